@@ -1,0 +1,31 @@
+"""Import Open3D reliably.
+
+open3d 0.20 wheels link against the system library libusb-1.0, which minimal machines lack.
+When it is missing we preload the copy shipped by the ``libusb-package`` wheel, so that a plain
+``pip install`` is enough. Every module imports Open3D through :func:`open3d`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+from types import ModuleType
+
+
+@functools.lru_cache(maxsize=1)
+def open3d() -> ModuleType:
+    try:
+        import open3d as o3d  # noqa: F401
+    except ImportError as exc:
+        if "libusb" not in str(exc):
+            raise
+        import libusb_package
+
+        path = libusb_package.get_library_path()
+        if path is None:
+            raise
+        ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+        import open3d as o3d
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    return o3d

@@ -1,0 +1,218 @@
+"""The HDF5 sequence file (DESIGN.md, "The sequence file"): one file per sequence.
+
+``SequenceWriter`` writes under a temporary name and renames when complete, so a ``.h5`` that
+exists is whole; ``Sequence`` opens one read-only and checks the schema with errors that name
+the file.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from types import TracebackType
+
+import h5py
+import numpy as np
+
+from nicepipe.atomic import atomic_path
+from nicepipe.datasets.frame import Frame
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.camera import Camera
+
+FORMAT_VERSION = 1
+REQUIRED_DATASETS = ("rgb", "depth", "timestamp", "source_index")
+REQUIRED_ATTRS = ("format_version", "dataset", "scene", "fx", "fy", "cx", "cy", "width", "height", "depth_scale")
+
+
+class SequenceWriter:
+    """Appends frames to a new sequence file; ``close()`` (or leaving the ``with``) publishes it.
+
+    If an exception escapes the ``with`` block, the temporary file is deleted and nothing is
+    published.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        dataset: str,
+        scene: str,
+        camera: Camera,
+        depth_scale: float,
+        source: str,
+        preprocess: list[dict] | dict,
+        has_pose: bool,
+        expected_frames: int | None = None,
+    ):
+        self.path = Path(path)
+        self.camera = camera
+        self.depth_scale = float(depth_scale)
+        self.has_pose = has_pose
+        self._ctx = atomic_path(self.path)
+        self._tmp = self._ctx.__enter__()
+        try:
+            self._h5 = h5py.File(self._tmp, "w")
+        except OSError as exc:
+            self._ctx.__exit__(type(exc), exc, exc.__traceback__)
+            raise NicepipeError(f"cannot write sequence file {self.path}: {exc}") from exc
+        H, W = camera.height, camera.width
+        n0 = expected_frames or 0
+        f = self._h5
+        comp = dict(compression="lzf", shuffle=True)
+        f.create_dataset("rgb", shape=(n0, H, W, 3), maxshape=(None, H, W, 3), dtype=np.uint8, chunks=(1, H, W, 3), **comp)
+        f.create_dataset("depth", shape=(n0, H, W), maxshape=(None, H, W), dtype=np.uint16, chunks=(1, H, W), **comp)
+        if has_pose:
+            f.create_dataset("pose", shape=(n0, 4, 4), maxshape=(None, 4, 4), dtype=np.float64, chunks=(256, 4, 4))
+        f.create_dataset("timestamp", shape=(n0,), maxshape=(None,), dtype=np.float64, chunks=(1024,))
+        f.create_dataset("source_index", shape=(n0,), maxshape=(None,), dtype=np.int64, chunks=(1024,))
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["dataset"] = dataset
+        f.attrs["scene"] = scene
+        for k, val in camera.as_dict().items():
+            f.attrs[k] = val
+        f.attrs["depth_scale"] = self.depth_scale
+        f.attrs["source"] = str(source)
+        f.attrs["preprocess"] = json.dumps(preprocess)
+        f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        self.count = 0
+
+    def append(self, frame: Frame) -> None:
+        H, W = self.camera.height, self.camera.width
+        if frame.rgb.shape != (H, W, 3):
+            raise NicepipeError(f"frame {frame.index}: image is {frame.rgb.shape[1]}x{frame.rgb.shape[0]}, expected {W}x{H}")
+        f = self._h5
+        i = self.count
+        if i >= f["rgb"].shape[0]:
+            new = max(i + 1, int(f["rgb"].shape[0] * 1.5) + 16)
+            for name in ("rgb", "depth", "pose", "timestamp", "source_index"):
+                if name in f:
+                    f[name].resize(new, axis=0)
+        f["rgb"][i] = frame.rgb
+        d = np.nan_to_num(frame.depth.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+        d = np.clip(np.rint(d * self.depth_scale), 0, 65535)
+        d[frame.depth <= 0] = 0
+        f["depth"][i] = d.astype(np.uint16)
+        if self.has_pose:
+            f["pose"][i] = np.full((4, 4), np.nan) if frame.pose is None else frame.pose
+        f["timestamp"][i] = frame.timestamp
+        f["source_index"][i] = frame.index
+        self.count += 1
+
+    def close(self) -> None:
+        f = self._h5
+        if self.count == 0:
+            self.abort(NicepipeError(f"no frames to write to {self.path}"))
+            raise NicepipeError(f"no frames to write to {self.path}")
+        for name in ("rgb", "depth", "pose", "timestamp", "source_index"):
+            if name in f and f[name].shape[0] != self.count:
+                f[name].resize(self.count, axis=0)
+        f.close()
+        self._ctx.__exit__(None, None, None)
+
+    def abort(self, exc: BaseException | None = None) -> None:
+        try:
+            self._h5.close()
+        finally:
+            err = exc or RuntimeError("aborted")
+            try:
+                self._ctx.__exit__(type(err), err, err.__traceback__)
+            except BaseException:  # the context re-raises what it was given; we only want the cleanup
+                pass
+
+    def __enter__(self) -> "SequenceWriter":
+        return self
+
+    def __exit__(self, et: type | None, ev: BaseException | None, tb: TracebackType | None) -> None:
+        if et is None:
+            self.close()
+        else:
+            self.abort(ev)
+
+
+class Sequence:
+    """A sequence file opened read-only. Frames are read lazily, one per call."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise NicepipeError(f"sequence file {self.path} does not exist")
+        try:
+            self._h5 = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise NicepipeError(f"sequence file {self.path} is not a readable HDF5 file ({exc})") from exc
+        f = self._h5
+        missing = [k for k in REQUIRED_DATASETS if k not in f] + [k for k in REQUIRED_ATTRS if k not in f.attrs]
+        if missing:
+            raise NicepipeError(f"sequence file {self.path} is not a nicepipe sequence: missing {', '.join(missing)}")
+        if int(f.attrs["format_version"]) != FORMAT_VERSION:
+            raise NicepipeError(
+                f"sequence file {self.path} has format_version {f.attrs['format_version']}, this nicepipe reads {FORMAT_VERSION}; re-ingest it"
+            )
+        self.dataset = str(f.attrs["dataset"])
+        self.scene = str(f.attrs["scene"])
+        self.camera = Camera(
+            int(f.attrs["width"]), int(f.attrs["height"]),
+            float(f.attrs["fx"]), float(f.attrs["fy"]), float(f.attrs["cx"]), float(f.attrs["cy"]),
+        )
+        self.depth_scale = float(f.attrs["depth_scale"])
+        self.source = str(f.attrs.get("source", ""))
+        self.preprocess = json.loads(f.attrs.get("preprocess", "[]"))
+        self.created = str(f.attrs.get("created", ""))
+        n = f["rgb"].shape[0]
+        shapes = {"depth": f["depth"].shape[0], "timestamp": f["timestamp"].shape[0], "source_index": f["source_index"].shape[0]}
+        if "pose" in f:
+            shapes["pose"] = f["pose"].shape[0]
+        bad = {k: v for k, v in shapes.items() if v != n}
+        if bad:
+            raise NicepipeError(f"sequence file {self.path} is corrupt: {n} rgb frames but " + ", ".join(f"{v} {k}" for k, v in bad.items()))
+        if f["rgb"].shape[1:] != (self.camera.height, self.camera.width, 3):
+            raise NicepipeError(f"sequence file {self.path} is corrupt: rgb shape {f['rgb'].shape} does not match width/height attributes")
+        self.timestamps = f["timestamp"][:]
+        self.source_index = f["source_index"][:]
+        self.poses = f["pose"][:] if "pose" in f else None
+
+    def __len__(self) -> int:
+        return self._h5["rgb"].shape[0]
+
+    @property
+    def name(self) -> str:
+        return f"{self.dataset}/{self.scene}"
+
+    @property
+    def has_poses(self) -> bool:
+        return self.poses is not None and bool(np.isfinite(self.poses).all(axis=(1, 2)).any())
+
+    def rgb(self, i: int) -> np.ndarray:
+        """uint8 (H, W, 3)."""
+        return self._read("rgb", i)
+
+    def depth(self, i: int) -> np.ndarray:
+        """float32 metres (H, W), 0 = no measurement."""
+        return (self._read("depth", i).astype(np.float32) / np.float32(self.depth_scale)).astype(np.float32)
+
+    def pose(self, i: int) -> np.ndarray | None:
+        """Ground-truth c2w, or ``None`` where the frame has none."""
+        if self.poses is None or not np.isfinite(self.poses[i]).all():
+            return None
+        return self.poses[i].copy()
+
+    def frame(self, i: int) -> Frame:
+        return Frame(int(self.source_index[i]), float(self.timestamps[i]), self.rgb(i), self.depth(i), self.pose(i))
+
+    def _read(self, name: str, i: int) -> np.ndarray:
+        if not 0 <= i < len(self):
+            raise IndexError(f"frame {i} out of range for {self.path} ({len(self)} frames)")
+        try:
+            return self._h5[name][i]
+        except OSError as exc:
+            raise NicepipeError(f"sequence file {self.path} is corrupt: cannot read {name}[{i}] ({exc})") from exc
+
+    def close(self) -> None:
+        self._h5.close()
+
+    def __enter__(self) -> "Sequence":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,91 @@
+"""Trajectory file formats: TUM (``t tx ty tz qx qy qz qw``) and Open3D ``.log``.
+
+Both hold camera-to-world poses. Readers check every value and name the file and line at fault.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nicepipe.atomic import write_text_atomic
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline import poses
+
+
+def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Timestamps (N,) and c2w poses (N, 4, 4) from a TUM-format file ('#' lines are comments)."""
+    path = Path(path)
+    if not path.is_file():
+        raise NicepipeError(f"trajectory file {path} does not exist")
+    stamps, rows = [], []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 8:
+            raise NicepipeError(f"{path}:{lineno}: expected 8 values 't tx ty tz qx qy qz qw', got {len(parts)}")
+        try:
+            values = [float(x) for x in parts]
+        except ValueError as exc:
+            raise NicepipeError(f"{path}:{lineno}: not a number: {exc}") from exc
+        if not np.isfinite(values).all():
+            raise NicepipeError(f"{path}:{lineno}: non-finite pose value")
+        stamps.append(values[0])
+        rows.append(values[1:])
+    if not rows:
+        raise NicepipeError(f"trajectory file {path} holds no poses")
+    arr = np.asarray(rows)
+    try:
+        T = poses.from_translation_quaternion(arr[:, :3], arr[:, 3:])
+    except NicepipeError as exc:
+        raise NicepipeError(f"{path}: {exc}") from exc
+    return np.asarray(stamps), T
+
+
+def format_tum_trajectory(timestamps: np.ndarray, c2w: np.ndarray) -> str:
+    t, q = poses.to_translation_quaternion(np.asarray(c2w).reshape(-1, 4, 4))
+    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world, OpenCV camera axes, metres)"]
+    for s, ti, qi in zip(np.asarray(timestamps), t, q):
+        lines.append(f"{s:.6f} " + " ".join(f"{x:.9f}" for x in (*ti, *qi)))
+    return "\n".join(lines) + "\n"
+
+
+def write_tum_trajectory(path: Path, timestamps: np.ndarray, c2w: np.ndarray) -> None:
+    """Write atomically; poses that are not finite (frames without a pose) are left out."""
+    c2w = np.asarray(c2w).reshape(-1, 4, 4)
+    keep = np.isfinite(c2w).all(axis=(1, 2))
+    write_text_atomic(Path(path), format_tum_trajectory(np.asarray(timestamps)[keep], c2w[keep]))
+
+
+def read_open3d_log(path: Path) -> np.ndarray:
+    """c2w poses (N, 4, 4) from an Open3D ``.log`` file: per pose a line 'i j n' then 4 matrix rows."""
+    path = Path(path)
+    if not path.is_file():
+        raise NicepipeError(f"trajectory file {path} does not exist")
+    lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    if len(lines) % 5 != 0 or not lines:
+        raise NicepipeError(f"{path}: expected blocks of 5 lines (a header and 4 matrix rows), got {len(lines)} lines")
+    out = []
+    for b in range(0, len(lines), 5):
+        try:
+            M = np.array([[float(x) for x in lines[b + r].split()] for r in range(1, 5)])
+        except ValueError as exc:
+            raise NicepipeError(f"{path}:{b + 2}: not a number: {exc}") from exc
+        if M.shape != (4, 4):
+            raise NicepipeError(f"{path}:{b + 2}: a pose needs 4 rows of 4 values")
+        if not np.isfinite(M).all():
+            raise NicepipeError(f"{path}:{b + 2}: non-finite pose value")
+        out.append(M)
+    return np.stack(out)
+
+
+def write_open3d_log(path: Path, c2w: np.ndarray) -> None:
+    c2w = np.asarray(c2w).reshape(-1, 4, 4)
+    rows = []
+    for i, T in enumerate(c2w):
+        rows.append(f"{i} {i} {i + 1}")
+        rows.extend(" ".join(f"{x:.10f}" for x in r) for r in T)
+    write_text_atomic(Path(path), "\n".join(rows) + "\n")

@@ -1,0 +1,114 @@
+"""Where outputs live: the workspace folder and its fixed layout (DESIGN.md, "The workspace").
+
+Every path a stage reads or writes under the workspace is built here, so the layout has one
+definition. "Most recent" means the newest modification time, which lets
+``nicepipe reconstruct && nicepipe evaluate`` run after a single ``nicepipe ingest``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from nicepipe.errors import NicepipeError
+
+DEFAULT_WORKSPACE = "nicepipe_work"
+
+
+def resolve_workspace(option: Path | str | None = None) -> Path:
+    """``--workspace``, else ``$NICEPIPE_WORKSPACE``, else ``./nicepipe_work`` (not created here)."""
+    if option is not None:
+        return Path(option)
+    env = os.environ.get("NICEPIPE_WORKSPACE")
+    return Path(env) if env else Path(DEFAULT_WORKSPACE)
+
+
+def sequences_dir(workspace: Path) -> Path:
+    return workspace / "sequences"
+
+
+def sequence_path(workspace: Path, dataset: str, scene: str) -> Path:
+    return sequences_dir(workspace) / dataset / f"{scene}.h5"
+
+
+def runs_dir(workspace: Path) -> Path:
+    return workspace / "runs"
+
+
+def run_dir(workspace: Path, run: str) -> Path:
+    return runs_dir(workspace) / run
+
+
+def references_dir(workspace: Path, dataset: str, scene: str, method: str) -> Path:
+    return workspace / "references" / dataset / scene / method
+
+
+def raw_dir(workspace: Path, dataset: str, scene: str) -> Path:
+    return workspace / "raw" / dataset / scene
+
+
+def ensure_writable_dir(path: Path) -> Path:
+    """Create ``path`` (and parents) or fail with a message naming it."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise NicepipeError(f"cannot create folder {path}: {exc.strerror or exc}") from exc
+    if not os.access(path, os.W_OK):
+        raise NicepipeError(f"folder {path} is not writable")
+    return path
+
+
+def latest_sequence(workspace: Path) -> Path:
+    """The most recently written sequence file, or an error saying none exists."""
+    files = [p for p in sequences_dir(workspace).glob("*/*.h5") if p.is_file()]
+    if not files:
+        raise NicepipeError(
+            f"no sequence in workspace {workspace} (looked in {sequences_dir(workspace)}); run `nicepipe ingest` first"
+        )
+    return max(files, key=lambda p: (p.stat().st_mtime_ns, str(p)))
+
+
+def find_sequence(workspace: Path, name: str | None) -> Path:
+    """Resolve a sequence argument: ``None`` (most recent), a ``.h5`` path, ``dataset/scene`` or ``scene``."""
+    if name is None:
+        return latest_sequence(workspace)
+    path = Path(name)
+    if path.suffix == ".h5":
+        if not path.is_file():
+            raise NicepipeError(f"sequence file {path} does not exist")
+        return path
+    if "/" in name:
+        dataset, scene = name.split("/", 1)
+        candidate = sequence_path(workspace, dataset, scene)
+        if candidate.is_file():
+            return candidate
+        raise NicepipeError(f"no sequence {name} in workspace {workspace} (looked for {candidate})")
+    matches = sorted(sequences_dir(workspace).glob(f"*/{name}.h5"))
+    if len(matches) == 1:
+        return matches[0]
+    if not matches:
+        raise NicepipeError(f"no sequence named {name!r} in {sequences_dir(workspace)}")
+    raise NicepipeError(
+        f"sequence name {name!r} is ambiguous: " + ", ".join(str(m) for m in matches) + "; give dataset/scene"
+    )
+
+
+def latest_run(workspace: Path) -> Path:
+    """The most recently modified run folder, or an error saying none exists."""
+    runs = [p for p in runs_dir(workspace).glob("*") if p.is_dir()]
+    if not runs:
+        raise NicepipeError(f"no run in workspace {workspace} (looked in {runs_dir(workspace)}); run `nicepipe reconstruct` first")
+    return max(runs, key=lambda p: (p.stat().st_mtime_ns, str(p)))
+
+
+def find_run(workspace: Path, name: str | None) -> Path:
+    """Resolve a run argument: ``None`` (most recent), a folder path, or a run name."""
+    if name is None:
+        return latest_run(workspace)
+    path = Path(name)
+    if path.is_dir():
+        return path
+    candidate = run_dir(workspace, name)
+    if candidate.is_dir():
+        return candidate
+    raise NicepipeError(f"no run {name!r}: neither a folder nor {candidate}")
