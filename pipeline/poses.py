@@ -108,3 +108,42 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
     return T
+
+
+# --- The parameterisation tracking and bundle adjustment optimise (torch) ---------------------
+# A pose is optimised as a unit quaternion (qw, qx, qy, qz; scalar first, normalised inside the
+# map so Adam may move it off the sphere) and a translation, as NICE-SLAM's reference code does.
+
+
+def matrix_to_quaternion_translation_torch(c2w: "torch.Tensor") -> "torch.Tensor":
+    """(4, 4) c2w -> (7,) tensor [qw, qx, qy, qz, tx, ty, tz] (float64 for precision)."""
+    import torch
+
+    c2w = c2w.detach().to(torch.float64).cpu().numpy()
+    t, q_xyzw = to_translation_quaternion(c2w)
+    return torch.tensor([q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2], *t], dtype=torch.float64)
+
+
+def quaternion_translation_to_matrix_torch(param: "torch.Tensor") -> "torch.Tensor":
+    """(7,) [qw, qx, qy, qz, tx, ty, tz] -> (4, 4) c2w, differentiable; the quaternion is normalised here."""
+    import torch
+
+    q = param[:4] / param[:4].norm()
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    R = torch.stack(
+        [
+            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+            torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
+    top = torch.cat([R, param[4:7, None]], dim=1)
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=param.dtype, device=param.device)
+    return torch.cat([top, bottom], dim=0)
+
+
+def constant_velocity(prev: np.ndarray, prev2: np.ndarray | None) -> np.ndarray:
+    """Constant-velocity prediction c2w_i = c2w_{i-1} (c2w_{i-2}^-1 c2w_{i-1}) (NICE-SLAM tracking init)."""
+    if prev2 is None:
+        return np.array(prev, dtype=np.float64)
+    return orthonormalize(prev @ inverse(prev2) @ prev)
