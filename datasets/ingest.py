@@ -1,0 +1,218 @@
+"""Ingest: a raw dataset folder -> one preprocessed sequence file (DESIGN.md, "The stages").
+
+Steps: find the source folder (or download it), parse it with the layout's reader, select
+frames, settle the camera, then decode, preprocess and append every frame to a
+:class:`SequenceWriter`, which publishes the ``.h5`` only when every frame is in. Images are
+decoded by a small thread pool (OpenCV releases the GIL while decoding PNG/JPEG), in order.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nicepipe.datasets import known_scenes
+from nicepipe.datasets.camera_file import CAMERA_FILE_NAME, read_camera_file
+from nicepipe.datasets.download import download_scene
+from nicepipe.datasets.frame import Frame
+from nicepipe.datasets.preprocess import FramePreprocessor
+from nicepipe.datasets.readers import READERS
+from nicepipe.datasets.readers.base import SourceFrame, SourceLayout, read_depth, read_rgb
+from nicepipe.datasets.store import SequenceWriter
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.camera import Camera
+from nicepipe.pipeline.workspace import ensure_writable_dir, raw_dir, sequence_path
+from nicepipe.progress import progress
+
+RAW_ENV = "NICEPIPE_RAW"
+
+
+def raw_dataset_dirs(dataset: str, workspace: Path) -> list[Path]:
+    """Folders holding a dataset's raw scenes: ``$NICEPIPE_RAW/<dataset>``, then ``<workspace>/raw/<dataset>``."""
+    dirs = []
+    env = os.environ.get(RAW_ENV)
+    if env:
+        dirs.append(Path(env) / dataset)
+    dirs.append(raw_dir(Path(workspace), dataset, "_").parent)
+    return dirs
+
+
+def find_source(dataset: str, scene: str, workspace: Path) -> Path:
+    """The first existing ``<raw>/<dataset>/<name>`` over the raw folders and the scene's folder names."""
+    looked = []
+    for base in raw_dataset_dirs(dataset, workspace):
+        for name in known_scenes.folder_names(dataset, scene):
+            candidate = base / name
+            if candidate.is_dir():
+                return candidate
+            looked.append(str(candidate))
+    raise NicepipeError(f"no source folder for {dataset} {scene}: looked in {', '.join(looked)}; give --src DIR or --download")
+
+
+@dataclass(frozen=True)
+class CameraChoice:
+    camera: Camera  # of the source depth image (= colour image, except ScanNet's colour)
+    distortion: tuple[float, float, float, float, float]
+    depth_scale: float  # source depth value per metre
+    origin: str  # where the intrinsics came from, for the record
+
+
+def resolve_camera(
+    dataset: str,
+    scene: str,
+    layout: SourceLayout,
+    size: tuple[int, int],
+    intrinsics: tuple[float, float, float, float] | None,
+    depth_scale: float | None,
+) -> CameraChoice:
+    """Intrinsics: ``--intrinsics``, else ``camera.json`` in the folder, else the known scene,
+    else the layout's own calibration file, else the dataset default where every scene shares
+    one camera (Replica, Co-Fusion); otherwise an error. ``size`` is the depth images' (W, H).
+    """
+    defaults = known_scenes.dataset_defaults(dataset)
+    known = known_scenes.known_scene(dataset, scene)
+    cam_path = layout.folder / CAMERA_FILE_NAME
+    cam_file = read_camera_file(cam_path) if cam_path.is_file() else None
+    width, height = size
+    distortion = known_scenes.NO_DISTORTION
+    if cam_file is not None:
+        distortion = cam_file.distortion
+    elif known is not None:
+        distortion = known.distortion
+    if intrinsics is not None:
+        fx, fy, cx, cy = intrinsics
+        camera, origin = Camera(width, height, fx, fy, cx, cy), "--intrinsics"
+    elif cam_file is not None:
+        camera, origin = cam_file.camera, str(cam_path)
+    elif known is not None and known.camera is not None:
+        camera, origin = known.camera, f"known scene {dataset} {scene}"
+    elif layout.camera is not None:
+        c = layout.camera
+        camera, origin = Camera(width, height, c.fx, c.fy, c.cx, c.cy), f"calibration file in {layout.folder}"
+    elif defaults.camera is not None:
+        camera, origin = defaults.camera, f"{dataset} default camera"
+    else:
+        raise NicepipeError(
+            f"{dataset} scene {scene!r} is not a known scene and {cam_path} does not exist: give --intrinsics fx,fy,cx,cy"
+        )
+    if (camera.width, camera.height) != (width, height):
+        raise NicepipeError(
+            f"the images in {layout.folder} are {width}x{height} but the camera ({origin}) is {camera.width}x{camera.height}; "
+            "give --intrinsics fx,fy,cx,cy for these images"
+        )
+    if depth_scale is not None:
+        scale = float(depth_scale)
+        if not (np.isfinite(scale) and scale > 0):
+            raise NicepipeError(f"--depth-scale must be a positive number, got {depth_scale}")
+    elif cam_file is not None and cam_file.depth_scale is not None:
+        scale = cam_file.depth_scale
+    else:
+        scale = defaults.depth_scale
+    return CameraChoice(camera, tuple(distortion), scale, origin)  # type: ignore[arg-type]
+
+
+def select_frames(frames: list[SourceFrame], selection: slice | None, folder: Path) -> list[SourceFrame]:
+    if selection is None:
+        return frames
+    chosen = frames[selection]
+    if not chosen:
+        raise NicepipeError(
+            f"--frames {selection.start}:{selection.stop}:{selection.step} selects no frame of the {len(frames)} in {folder}"
+        )
+    return chosen
+
+
+def _image_size(path: Path, depth_format: str) -> tuple[int, int]:
+    img = read_depth(path, depth_format, 1.0)
+    return img.shape[1], img.shape[0]
+
+
+def _load(frame: SourceFrame, layout: SourceLayout, scale: float, pre: FramePreprocessor) -> Frame:
+    rgb = read_rgb(frame.rgb_path)
+    depth = read_depth(frame.depth_path, layout.depth_format, scale)
+    try:
+        rgb, depth = pre(rgb, depth)
+    except NicepipeError as exc:
+        raise NicepipeError(f"frame {frame.index} ({frame.rgb_path}, {frame.depth_path}): {exc}") from exc
+    return Frame(frame.index, frame.timestamp, rgb, depth, frame.pose)
+
+
+def ingest(
+    dataset: str,
+    scene: str,
+    *,
+    workspace: Path,
+    src: Path | None = None,
+    frames: slice | None = None,
+    overwrite: bool = False,
+    download: bool = False,
+    intrinsics: tuple[float, float, float, float] | None = None,
+    depth_scale: float | None = None,
+) -> Path:
+    """Ingest one sequence into ``<workspace>/sequences/<dataset>/<scene>.h5``; returns that path.
+
+    ``frames`` selects among the source frames that survive association and frame-rate
+    subsampling (TUM) — i.e. among the frames that would be stored without it.
+    """
+    if dataset not in READERS:
+        raise NicepipeError(f"unknown dataset {dataset!r}; known datasets: {', '.join(sorted(READERS))}")
+    if not scene or "/" in scene or scene.startswith("."):
+        raise NicepipeError(f"scene name {scene!r} must be a plain name (no '/', not starting with '.')")
+    workspace = Path(workspace)
+    out = sequence_path(workspace, dataset, scene)
+    if out.exists() and not overwrite:
+        raise NicepipeError(f"sequence {out} already exists; pass --overwrite to replace it")
+    ensure_writable_dir(out.parent)
+
+    if src is not None:
+        folder = Path(src)
+        if not folder.is_dir():
+            raise NicepipeError(f"source folder {folder} does not exist")
+    elif download:
+        folder = download_scene(dataset, scene, raw_dataset_dirs(dataset, workspace)[0])
+    else:
+        folder = find_source(dataset, scene, workspace)
+
+    settings = known_scenes.dataset_defaults(dataset).preprocessing
+    layout = READERS[dataset](folder, settings)
+    chosen = select_frames(layout.frames, frames, folder)
+    for f in chosen:
+        for p in (f.rgb_path, f.depth_path):
+            if not p.is_file():
+                raise NicepipeError(f"image {p} listed for frame {f.index} does not exist")
+    size = _image_size(chosen[0].depth_path, layout.depth_format)
+    cam = resolve_camera(dataset, scene, layout, size, intrinsics, depth_scale)
+    pre = FramePreprocessor(cam.camera, cam.distortion, settings)
+
+    steps: list[dict] = list(layout.steps)
+    if frames is not None:
+        steps.append({"step": "select", "start": frames.start, "stop": frames.stop, "step_size": frames.step,
+                      "source_frames": len(layout.frames), "kept": len(chosen)})
+    steps += pre.steps
+    steps.append({"step": "camera", "from": cam.origin, "source": cam.camera.as_dict(), "source_depth_scale": cam.depth_scale})
+    store_scale = known_scenes.FLOAT_DEPTH_STORE_SCALE if layout.depth_format == "exr" else cam.depth_scale
+    has_pose = layout.has_pose
+
+    with SequenceWriter(
+        out, dataset=dataset, scene=scene, camera=pre.output_camera, depth_scale=store_scale, source=str(folder.resolve()),
+        preprocess=steps, has_pose=has_pose, expected_frames=len(chosen),
+    ) as writer, ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
+        pending: deque[Future] = deque()
+        todo = iter(chosen)
+        window = 2 * pool._max_workers + 2
+        bar = progress(total=len(chosen), desc=f"ingest {dataset}/{scene}", unit="frame")
+        with bar:
+            for f in todo:
+                pending.append(pool.submit(_load, f, layout, cam.depth_scale, pre))
+                if len(pending) >= window:
+                    writer.append(pending.popleft().result())
+                    bar.update(1)
+            while pending:
+                writer.append(pending.popleft().result())
+                bar.update(1)
+    return out

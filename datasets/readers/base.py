@@ -1,0 +1,161 @@
+"""What every layout reader returns, and the image decoding they share.
+
+A reader only parses a source folder's lists and pose files into :class:`SourceLayout` (one
+:class:`SourceFrame` per frame: paths, timestamp, pose). Images are decoded later, frame by
+frame (and in parallel), by :func:`read_rgb` / :func:`read_depth`, so that a bad list file is
+reported before any image is read and a 2000-frame sequence is never held in memory.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # before cv2 is imported (Co-Fusion depth)
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from nicepipe.errors import NicepipeError  # noqa: E402
+from nicepipe.pipeline import poses  # noqa: E402
+from nicepipe.pipeline.camera import Camera  # noqa: E402
+
+
+@dataclass(frozen=True)
+class SourceFrame:
+    """One source frame before decoding. ``pose``: c2w (4, 4) OpenCV axes, None = no valid pose."""
+
+    index: int  # index in the source sequence (stored as `source_index`)
+    timestamp: float  # seconds
+    rgb_path: Path
+    depth_path: Path
+    pose: np.ndarray | None = None
+
+
+@dataclass
+class SourceLayout:
+    """A parsed source folder.
+
+    ``camera`` is a calibration the layout itself carries (ScanNet's ``intrinsic_depth.txt``),
+    else None; ``steps`` are preprocessing records the reader already applied (TUM association
+    and frame-rate subsampling), in the form of the sequence file's ``preprocess`` attribute.
+    """
+
+    dataset: str
+    folder: Path
+    frames: list[SourceFrame]
+    has_pose: bool
+    depth_format: str = "png"  # "png" (uint16, value / depth_scale = metres) or "exr" (float metres)
+    camera: Camera | None = None
+    steps: list[dict] = field(default_factory=list)
+
+
+def require_dir(path: Path, what: str) -> Path:
+    if not path.is_dir():
+        raise NicepipeError(f"{what} {path} does not exist")
+    return path
+
+
+def require_file(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise NicepipeError(f"{what} {path} does not exist")
+    return path
+
+
+def numbered_files(folder: Path, pattern: str) -> dict[int, Path]:
+    """Files of ``folder`` whose names match ``pattern`` (a regex with one number group), by number."""
+    rx = re.compile(pattern)
+    found = {}
+    for p in folder.iterdir():
+        m = rx.fullmatch(p.name)
+        if m:
+            found[int(m.group(1))] = p
+    return found
+
+
+def contiguous(found: dict[int, Path], first: int, folder: Path, template: str) -> list[Path]:
+    """The files numbered ``first``, ``first + 1``, ...; a gap is an error naming the missing file."""
+    if not found:
+        raise NicepipeError(f"no images matching {template} in {folder}")
+    last = max(found)
+    missing = [i for i in range(first, last + 1) if i not in found]
+    if missing:
+        raise NicepipeError(f"missing image {folder / (template % missing[0])} ({len(missing)} missing between {first} and {last})")
+    return [found[i] for i in range(first, last + 1)]
+
+
+def checked_pose(M: np.ndarray, where: str) -> np.ndarray:
+    """A c2w read from a file: finite and rigid (rotation orthonormal within 1e-3), else an error."""
+    M = np.asarray(M, dtype=np.float64)
+    if not np.isfinite(M).all():
+        raise NicepipeError(f"{where}: non-finite pose value")
+    if not poses.is_valid_pose(M, tol=1e-3):
+        raise NicepipeError(f"{where}: pose is not a rigid transform (rotation not orthonormal or bottom row not 0 0 0 1)")
+    return M
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """uint8 (H, W, 3) RGB; grey images are expanded, alpha dropped. Errors name the file."""
+    data = _read_bytes(path)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise NicepipeError(f"cannot decode colour image {path} (unreadable or truncated)")
+    if img.dtype != np.uint8:
+        raise NicepipeError(f"colour image {path} is {img.dtype}, expected 8-bit")
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_depth(path: Path, depth_format: str, depth_scale: float) -> np.ndarray:
+    """float32 metres (H, W), 0 = no measurement, from a 16-bit PNG (value / scale) or a float EXR."""
+    if depth_format == "exr":
+        d = _read_exr(path)
+    else:
+        data = _read_bytes(path)
+        d = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        if d is None:
+            raise NicepipeError(f"cannot decode depth image {path} (unreadable or truncated)")
+        if d.ndim != 2 or d.dtype != np.uint16:
+            shape = "x".join(map(str, d.shape))
+            raise NicepipeError(f"depth image {path} is {d.dtype} {shape}, expected one 16-bit channel")
+    depth = d.astype(np.float32) / np.float32(depth_scale)
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+def _read_bytes(path: Path) -> np.ndarray:
+    try:
+        return np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise NicepipeError(f"cannot read image {path}: {exc.strerror or exc}") from exc
+
+
+def _read_exr(path: Path) -> np.ndarray:
+    """One float channel of an EXR. OpenCV wheels may lack EXR; the OpenEXR package reads it then."""
+    img = None
+    if cv2.haveImageReader(str(path)):
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_ANYDEPTH)
+    if img is None:
+        try:
+            import OpenEXR
+        except ImportError as exc:  # pragma: no cover - depends on the installation
+            raise NicepipeError(f"cannot read EXR depth {path}: OpenCV lacks EXR support and the OpenEXR package is not installed") from exc
+        try:
+            with OpenEXR.File(str(path)) as f:
+                channels = f.channels()
+                name = next((n for n in ("Y", "Z", "R", "depth") if n in channels), next(iter(channels), None))
+                if name is None:
+                    raise NicepipeError(f"EXR depth {path} has no channels")
+                img = np.array(channels[name].pixels)
+        except NicepipeError:
+            raise
+        except Exception as exc:  # OpenEXR raises plain exceptions for truncated files
+            raise NicepipeError(f"cannot decode EXR depth {path} (unreadable or truncated): {exc}") from exc
+    if img.ndim == 3:
+        img = img[..., 0]
+    return img.astype(np.float32)

@@ -1,0 +1,78 @@
+"""TUM RGB-D layout: ``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` and the images they list.
+
+Colour and depth are not synchronised, and ground truth runs at a higher rate, so the frame
+list is built by association (each depth frame with its closest colour frame and pose, at most
+0.08 s apart) and then subsampled to at most 32 Hz, as in the NICE-SLAM reference code
+(PAPER.md "Per-dataset settings"). Ground-truth poses are the optical frame's c2w with OpenCV
+axes in the dataset's world frame; they are not made relative to the first frame.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nicepipe.datasets.known_scenes import Preprocessing
+from nicepipe.datasets.preprocess import associate, subsample_rate
+from nicepipe.datasets.readers.base import SourceFrame, SourceLayout, require_dir, require_file
+from nicepipe.datasets.trajectory_files import read_tum_trajectory
+from nicepipe.errors import NicepipeError
+
+
+def read_list(path: Path) -> tuple[np.ndarray, list[str]]:
+    """Timestamps and file names of a TUM list file (``timestamp filename``; '#' lines are comments)."""
+    require_file(path, "list file")
+    stamps, names = [], []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 2:
+            raise NicepipeError(f"{path}:{lineno}: expected 'timestamp filename', got {line!r}")
+        try:
+            t = float(parts[0])
+        except ValueError as exc:
+            raise NicepipeError(f"{path}:{lineno}: timestamp {parts[0]!r} is not a number") from exc
+        if not np.isfinite(t):
+            raise NicepipeError(f"{path}:{lineno}: non-finite timestamp {parts[0]!r}")
+        stamps.append(t)
+        names.append(parts[1])
+    if not stamps:
+        raise NicepipeError(f"list file {path} lists no images")
+    return np.asarray(stamps), names
+
+
+def read_tum(folder: Path, settings: Preprocessing) -> SourceLayout:
+    require_dir(folder, "TUM source folder")
+    rgb_t, rgb_names = read_list(folder / "rgb.txt")
+    depth_t, depth_names = read_list(folder / "depth.txt")
+    gt_path = folder / "groundtruth.txt"
+    pose_t = pose_T = None
+    if gt_path.is_file():
+        pose_t, pose_T = read_tum_trajectory(gt_path)
+    max_dt = settings.associate_max_dt if settings.associate_max_dt is not None else 0.08
+    d_idx, r_idx, p_idx, record = associate(depth_t, rgb_t, pose_t, max_dt)
+    steps = [record]
+    if d_idx.size == 0:
+        raise NicepipeError(
+            f"TUM folder {folder}: no depth frame has a colour frame"
+            + (" and a ground-truth pose" if pose_t is not None else "") + f" within {max_dt} s"
+        )
+    if settings.max_rate_hz:
+        keep, rec = subsample_rate(depth_t[d_idx], settings.max_rate_hz)
+        d_idx, r_idx = d_idx[keep], r_idx[keep]
+        p_idx = None if p_idx is None else p_idx[keep]
+        steps.append(rec)
+    frames = [
+        SourceFrame(
+            index=int(d),
+            timestamp=float(depth_t[d]),
+            rgb_path=folder / rgb_names[r],
+            depth_path=folder / depth_names[d],
+            pose=None if p_idx is None else pose_T[p_idx[k]],
+        )
+        for k, (d, r) in enumerate(zip(d_idx, r_idx))
+    ]
+    return SourceLayout("tum", folder, frames, has_pose=pose_t is not None, steps=steps)
