@@ -98,8 +98,7 @@ def checked_pose(M: np.ndarray, where: str) -> np.ndarray:
 
 def read_rgb(path: Path) -> np.ndarray:
     """uint8 (H, W, 3) RGB; grey images are expanded, alpha dropped. Errors name the file."""
-    data = _read_bytes(path)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    img = _decode(path)
     if img is None:
         raise NicepipeError(f"cannot decode colour image {path} (unreadable or truncated)")
     if img.dtype != np.uint8:
@@ -116,8 +115,7 @@ def read_depth(path: Path, depth_format: str, depth_scale: float) -> np.ndarray:
     if depth_format == "exr":
         d = _read_exr(path)
     else:
-        data = _read_bytes(path)
-        d = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        d = _decode(path)
         if d is None:
             raise NicepipeError(f"cannot decode depth image {path} (unreadable or truncated)")
         if d.ndim != 2 or d.dtype != np.uint16:
@@ -128,11 +126,20 @@ def read_depth(path: Path, depth_format: str, depth_scale: float) -> np.ndarray:
     return depth
 
 
-def _read_bytes(path: Path) -> np.ndarray:
+def _decode(path: Path) -> np.ndarray | None:
+    """The decoded image, or None if it is not a readable image (empty, truncated, not an image)."""
     try:
-        return np.fromfile(path, dtype=np.uint8)
+        data = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
         raise NicepipeError(f"cannot read image {path}: {exc.strerror or exc}") from exc
+    if data.size == 0:
+        return None
+    if data[:2].tobytes() == b"\xff\xd8" and b"\xff\xd9" not in data[-32:].tobytes():
+        return None  # a JPEG without its end marker is truncated; OpenCV would pad it with grey
+    try:
+        return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        return None
 
 
 def _read_exr(path: Path) -> np.ndarray:
