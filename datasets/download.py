@@ -10,6 +10,7 @@ unpacked. Unpacking goes to a temporary folder first, so a scene folder that exi
 from __future__ import annotations
 
 import hashlib
+import http.client
 import re
 import shutil
 import tarfile
@@ -78,9 +79,12 @@ def fetch(url: str, dest: Path, *, size: int | None = None, sha256: str | None =
                     while chunk := response.read(CHUNK):
                         out.write(chunk)
                         bar.update(len(chunk))
-    except (urllib.error.URLError, OSError, TimeoutError) as exc:
+    except urllib.error.HTTPError as exc:
+        raise NicepipeError(f"download of {url} failed: HTTP {exc.code} {exc.reason}") from exc
+    except (urllib.error.URLError, http.client.HTTPException, OSError, TimeoutError) as exc:
         reason = getattr(exc, "reason", None) or exc
-        raise NicepipeError(f"download of {url} failed ({reason}); run again to resume from {part}") from exc
+        resume = f"; run again to resume from {part}" if part.is_file() and part.stat().st_size else ""
+        raise NicepipeError(f"download of {url} failed ({type(exc).__name__}: {reason}){resume}") from exc
     got = part.stat().st_size
     expected = size if size is not None else total
     if expected is not None and got != expected:
