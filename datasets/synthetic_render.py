@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nicepipe.datasets.synthetic_scene import Part, Room
+from nicepipe.datasets.synthetic_scene import Part, Room, rowmul
 from nicepipe.o3d import open3d
 from nicepipe.pipeline.camera import Camera, camera_directions
 
@@ -32,7 +32,7 @@ def _lambert(normals: np.ndarray) -> np.ndarray:
     """(N, 3) unit normals -> (N,) light factor."""
     out = np.full(len(normals), AMBIENT)
     for d, w in LIGHTS:
-        out += w * np.maximum(normals @ d, 0.0)
+        out += w * np.maximum(rowmul(normals, d[:, None])[:, 0], 0.0)
     return out
 
 
@@ -53,8 +53,8 @@ class PartCaster:
     def cast(self, origins: np.ndarray, directions: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """World rays (N, 3) + (N, 3) against the part at world-from-local ``pose`` -> t_hit (N,), inf on a miss."""
         R, t = pose[:3, :3], pose[:3, 3]
-        o = (origins - t) @ R
-        d = directions @ R
+        o = rowmul(origins - t, R)
+        d = rowmul(directions, R)
         rays = np.concatenate([o, d], axis=1).astype(np.float32)
         return self._scene.cast_rays(open3d().core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
 
@@ -120,7 +120,7 @@ def render_view(
     c2w = np.asarray(c2w, dtype=np.float64)
     u, v = camera.pixel_grid()
     d_cam = camera_directions(camera, u.reshape(-1), v.reshape(-1))  # (HW, 3), z = 1
-    dirs = d_cam @ c2w[:3, :3].T
+    dirs = rowmul(d_cam, c2w[:3, :3].T)
     origins = np.broadcast_to(c2w[:3, 3], dirs.shape).copy()
     t, part_idx = renderer_for(room).cast(origins, dirs)
     on_moving = np.zeros(len(t), dtype=bool)

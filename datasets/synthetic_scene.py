@@ -24,10 +24,19 @@ from nicepipe.o3d import open3d
 PART_KINDS = ("box", "cylinder", "sphere")
 TEXTURE_KINDS = ("noise", "stripes", "checker")
 
+
+def rowmul(points: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``points @ M`` for (N, 3) points and a (3, K) matrix, without BLAS.
+
+    numpy hands such thin products to a multithreaded BLAS, whose threads cost far more than
+    the arithmetic on a busy machine (4x slower frames measured on 2 shared cores).
+    """
+    return points[:, 0, None] * M[0] + points[:, 1, None] * M[1] + points[:, 2, None] * M[2]
+
 # Mesh tessellation: the chord error of a circle of radius r with n segments is
-# r (1 - cos(pi / n)), 0.6 mm for r = 0.3 m and n = 48.
+# r (1 - cos(pi / n)), 0.6 mm for r = 0.3 m and n = 48 (spheres: 48 rings, about twice that at a facet centre).
 CYLINDER_SEGMENTS = 48
-SPHERE_RESOLUTION = 24
+SPHERE_RESOLUTION = 48
 
 
 @dataclass(frozen=True)
@@ -46,7 +55,7 @@ class Texture:
 
     def __call__(self, local_points: np.ndarray) -> np.ndarray:
         """(N, 3) local points -> (N,) modulation in [-1, 1]."""
-        waves = np.sin(local_points @ self.frequencies.T + self.phases)  # (N, K)
+        waves = np.sin(rowmul(local_points, self.frequencies.T) + self.phases)  # (N, K)
         if self.kind == "noise":
             return np.tanh(waves.sum(axis=1) / np.sqrt(0.5 * waves.shape[1]))
         if self.kind == "stripes":
@@ -110,7 +119,7 @@ class Part:
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """World (N, 3) -> local (N, 3)."""
         R, t = self.pose[:3, :3], self.pose[:3, 3]
-        return (np.asarray(points, dtype=np.float64) - t) @ R
+        return rowmul(np.asarray(points, dtype=np.float64) - t, R)
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Exact occupancy of world points (N, 3) -> bool (N,) (the boundary counts as inside)."""
@@ -141,7 +150,7 @@ class Part:
         else:
             n = q.copy()
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        return n @ self.pose[:3, :3].T
+        return rowmul(n, self.pose[:3, :3].T)
 
     def local_bounds(self) -> np.ndarray:
         """(2, 3) local axis-aligned bounding box."""
@@ -198,7 +207,7 @@ class Part:
             nl /= np.linalg.norm(nl, axis=1, keepdims=True)
             q = nl * p["radius"]
         R, t = self.pose[:3, :3], self.pose[:3, 3]
-        return q @ R.T + t, nl @ R.T
+        return rowmul(q, R.T) + t, rowmul(nl, R.T)
 
     def local_mesh(self):  # -> open3d.geometry.TriangleMesh
         """Closed triangle mesh of the solid in its local frame (vertices on the analytic surface)."""
