@@ -14,6 +14,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from nicepipe.datasets import known_scenes
@@ -22,7 +23,7 @@ from nicepipe.datasets.download import download_scene
 from nicepipe.datasets.frame import Frame
 from nicepipe.datasets.preprocess import FramePreprocessor
 from nicepipe.datasets.readers import READERS
-from nicepipe.datasets.readers.base import SourceFrame, SourceLayout, read_depth, read_rgb
+from nicepipe.datasets.readers.base import SourceFrame, SourceLayout, depth_to_metres, read_bgr, read_depth_raw
 from nicepipe.datasets.store import SequenceWriter
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.camera import Camera
@@ -128,18 +129,21 @@ def select_frames(frames: list[SourceFrame], selection: slice | None, folder: Pa
 
 
 def _image_size(path: Path, depth_format: str) -> tuple[int, int]:
-    img = read_depth(path, depth_format, 1.0)
+    img = read_depth_raw(path, depth_format)
     return img.shape[1], img.shape[0]
 
 
 def _load(frame: SourceFrame, layout: SourceLayout, scale: float, pre: FramePreprocessor) -> Frame:
-    rgb = read_rgb(frame.rgb_path)
-    depth = read_depth(frame.depth_path, layout.depth_format, scale)
+    """Decode and preprocess one frame. Resampling runs on BGR and raw depth values (nearest
+    neighbour keeps them exact); channels are swapped and depth scaled on the smaller result."""
+    bgr = read_bgr(frame.rgb_path)
+    raw = read_depth_raw(frame.depth_path, layout.depth_format)
     try:
-        rgb, depth = pre(rgb, depth)
+        bgr, raw = pre(bgr, raw)
     except NicepipeError as exc:
         raise NicepipeError(f"frame {frame.index} ({frame.rgb_path}, {frame.depth_path}): {exc}") from exc
-    return Frame(frame.index, frame.timestamp, rgb, depth, frame.pose)
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return Frame(frame.index, frame.timestamp, rgb, depth_to_metres(raw, scale), frame.pose)
 
 
 def ingest(

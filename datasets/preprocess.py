@@ -115,7 +115,8 @@ class FramePreprocessor:
         self.output_camera = cam
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """rgb uint8 (H, W, 3) and depth float32 (H, W) of the source -> the stored ones."""
+        """Colour uint8 (H, W, 3) (any channel order) and depth (H, W) (any dtype: values are
+        only moved, never mixed) of the source -> the stored ones."""
         cam = self.input_camera
         if self.settings.colour_to_depth_size and rgb.shape[:2] != (cam.height, cam.width):
             rgb = cv2.resize(rgb, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)

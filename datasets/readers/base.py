@@ -96,34 +96,52 @@ def checked_pose(M: np.ndarray, where: str) -> np.ndarray:
     return M
 
 
-def read_rgb(path: Path) -> np.ndarray:
-    """uint8 (H, W, 3) RGB; grey images are expanded, alpha dropped. Errors name the file."""
+def read_bgr(path: Path) -> np.ndarray:
+    """uint8 (H, W, 3) in OpenCV's BGR order; grey images are expanded, alpha dropped.
+
+    Ingest keeps BGR through resampling and swaps channels on the smaller stored image.
+    """
     img = _decode(path)
     if img is None:
         raise NicepipeError(f"cannot decode colour image {path} (unreadable or truncated)")
     if img.dtype != np.uint8:
         raise NicepipeError(f"colour image {path} is {img.dtype}, expected 8-bit")
     if img.ndim == 2:
-        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     if img.shape[2] == 4:
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    return img
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """uint8 (H, W, 3) RGB. Errors name the file."""
+    return cv2.cvtColor(read_bgr(path), cv2.COLOR_BGR2RGB)
+
+
+def read_depth_raw(path: Path, depth_format: str) -> np.ndarray:
+    """The depth file's values: uint16 (H, W) for PNG, float32 metres for EXR."""
+    if depth_format == "exr":
+        return _read_exr(path)
+    d = _decode(path)
+    if d is None:
+        raise NicepipeError(f"cannot decode depth image {path} (unreadable or truncated)")
+    if d.ndim != 2 or d.dtype != np.uint16:
+        shape = "x".join(map(str, d.shape))
+        raise NicepipeError(f"depth image {path} is {d.dtype} {shape}, expected one 16-bit channel")
+    return d
+
+
+def depth_to_metres(raw: np.ndarray, depth_scale: float) -> np.ndarray:
+    """float32 metres = value / scale; non-finite and negative values become 0 (no measurement)."""
+    depth = raw.astype(np.float32) / np.float32(depth_scale)
+    if raw.dtype.kind == "f":
+        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
 
 
 def read_depth(path: Path, depth_format: str, depth_scale: float) -> np.ndarray:
     """float32 metres (H, W), 0 = no measurement, from a 16-bit PNG (value / scale) or a float EXR."""
-    if depth_format == "exr":
-        d = _read_exr(path)
-    else:
-        d = _decode(path)
-        if d is None:
-            raise NicepipeError(f"cannot decode depth image {path} (unreadable or truncated)")
-        if d.ndim != 2 or d.dtype != np.uint16:
-            shape = "x".join(map(str, d.shape))
-            raise NicepipeError(f"depth image {path} is {d.dtype} {shape}, expected one 16-bit channel")
-    depth = d.astype(np.float32) / np.float32(depth_scale)
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth
+    return depth_to_metres(read_depth_raw(path, depth_format), depth_scale)
 
 
 def _decode(path: Path) -> np.ndarray | None:
