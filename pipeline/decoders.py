@@ -1,0 +1,314 @@
+"""The MLP decoders of NICE-SLAM (paper Sec. 3.1) and their weight files. No grids live here.
+
+* :class:`OccupancyDecoder` ``"coarse"``: f⁰(φ⁰(p)), the feature only (no point input).
+* :class:`OccupancyDecoder` ``"middle"``: f¹(p, φ¹(p)).
+* :class:`OccupancyDecoder` ``"fine"``: f²(p, [φ¹(p), φ²(p)]), a *residual* logit added to the mid one.
+* :class:`ColorDecoder`: g(p, ψ(p)) -> RGB in [0, 1].
+
+All have hidden width 32 and 5 fully connected blocks; the point decoders feed a learnable
+Gaussian Fourier embedding of the point (93 features, B ~ N(0, 25²), sin; reference code) to
+the first block, add the interpolated feature to every hidden layer through its own linear layer,
+and re-inject the embedding after block 2 (skip). The coarse decoder starts from the feature and
+re-injects the feature at the skip, with no per-layer injection (reference code ``MLP_no_xyz``).
+Decoder outputs are logits; occupancy = sigmoid(OCCUPANCY_SCALE * logit) (reference code).
+
+The three occupancy decoders are pretrained (``nicepipe pretrain``) and shipped as package data
+(``nicepipe.decoders``: ``coarse.pt``, ``middle.pt``, ``fine.pt``). Loading is strict: the file's
+level and architecture must match the code's, or a :class:`NicepipeError` names the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from nicepipe.atomic import atomic_path
+from nicepipe.errors import NicepipeError
+
+OCCUPANCY_SCALE = 10.0
+OCCUPANCY_LEVELS = ("coarse", "middle", "fine")
+FILE_FORMAT = "nicepipe.decoder"
+FILE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DecoderArchitecture:
+    """The shape of every decoder; weight files record it and loading refuses any other."""
+
+    hidden_size: int = 32
+    """Width of every hidden layer."""
+    n_blocks: int = 5
+    """Number of fully connected hidden blocks."""
+    skip_block: int = 2
+    """After this block (0-based) the point embedding (coarse: the feature) is concatenated back in."""
+    fourier_features: int = 93
+    """Size of the Gaussian Fourier point embedding."""
+    fourier_scale: float = 25.0
+    """Standard deviation of the Fourier matrix B at initialisation (per metre of world coordinates)."""
+    feature_dim: int = 32
+    """Channels of one feature grid; the fine decoder takes twice this ([mid, fine])."""
+
+    def __post_init__(self) -> None:
+        if min(self.hidden_size, self.n_blocks, self.fourier_features, self.feature_dim) <= 0:
+            raise NicepipeError(f"decoder architecture sizes must be positive: {self}")
+        if not 0 <= self.skip_block < self.n_blocks - 1:
+            raise NicepipeError(f"decoder skip_block must be in [0, n_blocks - 2], got {self.skip_block}")
+
+    def input_features(self, level: str) -> int:
+        """Feature inputs of a level's decoder (fine: concatenated mid and fine features)."""
+        return 2 * self.feature_dim if level == "fine" else self.feature_dim
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def digest(self, level: str) -> str:
+        """A short hash of level + architecture, stored in weight files."""
+        text = json.dumps({"level": level, **self.as_dict()}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _init_linear(layer: nn.Linear, gain: float, generator: torch.Generator | None) -> None:
+    """Xavier-uniform weights (reference ``DenseLayer``), zero bias, from an explicit generator."""
+    fan_out, fan_in = layer.weight.shape
+    a = gain * math.sqrt(6.0 / (fan_in + fan_out))
+    with torch.no_grad():
+        layer.weight.uniform_(-a, a, generator=generator)
+        layer.bias.zero_()
+
+
+class GaussianFourierEmbedding(nn.Module):
+    """sin(p B) with a learnable B (3, m) ~ N(0, scale²) (reference code, after Tancik et al. 2020).
+
+    Points are world coordinates in metres, as the reference code feeds them.
+    """
+
+    def __init__(self, features: int = 93, scale: float = 25.0, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.B = nn.Parameter(torch.randn(3, features, generator=generator) * scale)
+
+    def forward(self, points: Tensor) -> Tensor:  # (N, 3) -> (N, m)
+        return torch.sin(points @ self.B)
+
+
+class _PointFeatureMLP(nn.Module):
+    """Point embedding through ``n_blocks`` ReLU layers, feature added per layer, one skip."""
+
+    def __init__(self, arch: DecoderArchitecture, c_dim: int, out_dim: int, generator: torch.Generator | None) -> None:
+        super().__init__()
+        h, e = arch.hidden_size, arch.fourier_features
+        self.skip = arch.skip_block
+        self.embedding = GaussianFourierEmbedding(e, arch.fourier_scale, generator)
+        ins = [e] + [h + e if i - 1 == self.skip else h for i in range(1, arch.n_blocks)]
+        self.layers = nn.ModuleList(nn.Linear(n, h) for n in ins)
+        self.feature_layers = nn.ModuleList(nn.Linear(c_dim, h) for _ in range(arch.n_blocks))
+        self.output = nn.Linear(h, out_dim)
+        relu_gain = math.sqrt(2.0)
+        for layer in self.layers:
+            _init_linear(layer, relu_gain, generator)
+        for layer in self.feature_layers:
+            _init_linear(layer, 1.0, generator)
+        _init_linear(self.output, 1.0, generator)
+
+    def forward(self, points: Tensor, features: Tensor, embedded: Tensor | None = None) -> Tensor:
+        """``points`` (N, 3), ``features`` (N, c_dim) -> (N, out_dim); ``embedded`` (N, m) may be
+        passed when the caller computed the embedding already (SceneModel fuses them).
+
+        Computed without materialising the skip concatenation: the skip layer's weight is split
+        into its embedding and hidden columns, and the embedding part is evaluated together with
+        the first layer; all per-layer feature injections are one matrix product. The result is
+        the plain ``cat([e, h]) @ W.T`` network (memory traffic dominates on the CPU).
+        """
+        e = self.embedding(points) if embedded is None else embedded
+        m, skip_layer = e.shape[1], self.layers[self.skip + 1]
+        first = self.layers[0]
+        pre = F.linear(
+            e,
+            torch.cat([first.weight, skip_layer.weight[:, :m]], dim=0),
+            torch.cat([first.bias, skip_layer.bias], dim=0),
+        )
+        pre_first, pre_skip = pre.chunk(2, dim=1)
+        w = torch.cat([l.weight for l in self.feature_layers], dim=0)
+        b = torch.cat([l.bias for l in self.feature_layers], dim=0)
+        injected = F.linear(features, w, b).chunk(len(self.layers), dim=1)
+        h = F.relu(pre_first) + injected[0]
+        for i in range(1, len(self.layers)):
+            layer = self.layers[i]
+            if i == self.skip + 1:
+                z = torch.addmm(pre_skip, h, layer.weight[:, m:].T)
+            else:
+                z = F.linear(h, layer.weight, layer.bias)
+            h = F.relu(z) + injected[i]
+        return self.output(h)
+
+
+class _FeatureOnlyMLP(nn.Module):
+    """The coarse decoder body: the feature is the input and is re-injected at the skip."""
+
+    def __init__(self, arch: DecoderArchitecture, c_dim: int, out_dim: int, generator: torch.Generator | None) -> None:
+        super().__init__()
+        h = arch.hidden_size
+        self.skip = arch.skip_block
+        ins = [c_dim] + [h + c_dim if i - 1 == self.skip else h for i in range(1, arch.n_blocks)]
+        self.layers = nn.ModuleList(nn.Linear(n, h) for n in ins)
+        self.output = nn.Linear(h, out_dim)
+        for layer in self.layers:
+            _init_linear(layer, math.sqrt(2.0), generator)
+        _init_linear(self.output, 1.0, generator)
+
+    def forward(self, features: Tensor) -> Tensor:
+        h = features
+        for i, layer in enumerate(self.layers):
+            h = F.relu(layer(h))
+            if i == self.skip:
+                h = torch.cat([features, h], dim=1)
+        return self.output(h)
+
+
+class OccupancyDecoder(nn.Module):
+    """One of f⁰ (``"coarse"``), f¹ (``"middle"``), f² (``"fine"``, residual); returns logits (N,)."""
+
+    def __init__(self, level: str, arch: DecoderArchitecture | None = None, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        if level not in OCCUPANCY_LEVELS:
+            raise NicepipeError(f"unknown decoder level {level!r}; expected one of {OCCUPANCY_LEVELS}")
+        self.level = level
+        self.arch = arch or DecoderArchitecture()
+        c_dim = self.arch.input_features(level)
+        if level == "coarse":
+            self.net: nn.Module = _FeatureOnlyMLP(self.arch, c_dim, 1, generator)
+        else:
+            self.net = _PointFeatureMLP(self.arch, c_dim, 1, generator)
+
+    @property
+    def embedding(self) -> GaussianFourierEmbedding | None:
+        """The point embedding (None for the coarse decoder, which takes no point)."""
+        return getattr(self.net, "embedding", None)
+
+    def forward(self, points: Tensor | None, features: Tensor, embedded: Tensor | None = None) -> Tensor:
+        """Logits (N,) from ``points`` (N, 3) (ignored, may be None, for coarse) and ``features``
+        (N, 32), or (N, 64) = [mid, fine] for the fine level."""
+        if self.level == "coarse":
+            return self.net(features).squeeze(-1)
+        return self.net(points, features, embedded).squeeze(-1)
+
+
+class ColorDecoder(nn.Module):
+    """g_ω(p, ψ(p)) -> RGB (N, 3) in [0, 1] (sigmoid); optimised at run time, not pretrained."""
+
+    def __init__(self, arch: DecoderArchitecture | None = None, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.arch = arch or DecoderArchitecture()
+        self.net = _PointFeatureMLP(self.arch, self.arch.feature_dim, 3, generator)
+
+    @property
+    def embedding(self) -> GaussianFourierEmbedding:
+        return self.net.embedding
+
+    def forward(self, points: Tensor, features: Tensor, embedded: Tensor | None = None) -> Tensor:
+        return torch.sigmoid(self.net(points, features, embedded))
+
+
+def occupancy_from_logit(logit: Tensor) -> Tensor:
+    """Occupancy probability sigmoid(OCCUPANCY_SCALE * logit) (reference code)."""
+    return torch.sigmoid(OCCUPANCY_SCALE * logit)
+
+
+# ---------------------------------------------------------------------------- weight files
+def save_decoder(path: Path | str, decoder: OccupancyDecoder, metadata: dict[str, Any] | None = None) -> Path:
+    """Write ``decoder`` with its level, architecture and JSON-able ``metadata`` (atomically)."""
+    path = Path(path)
+    metadata = dict(metadata or {})
+    try:
+        json.dumps(metadata)
+    except (TypeError, ValueError) as exc:
+        raise NicepipeError(f"decoder metadata for {path} is not JSON-serialisable: {exc}") from None
+    payload = {
+        "format": FILE_FORMAT,
+        "format_version": FILE_VERSION,
+        "level": decoder.level,
+        "architecture": decoder.arch.as_dict(),
+        "digest": decoder.arch.digest(decoder.level),
+        "metadata": metadata,
+        "state_dict": {k: v.detach().cpu().clone() for k, v in decoder.state_dict().items()},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def _read_payload(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise NicepipeError(f"decoder weights {path} not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any failure to unpickle means a corrupt or foreign file
+        raise NicepipeError(f"decoder weights {path} are not a readable torch file ({type(exc).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
+        raise NicepipeError(f"decoder weights {path} are not a nicepipe decoder file (no '{FILE_FORMAT}' format tag)")
+    if payload.get("format_version") != FILE_VERSION:
+        raise NicepipeError(f"decoder weights {path} have format version {payload.get('format_version')}, expected {FILE_VERSION}")
+    return payload
+
+
+def read_decoder_metadata(path: Path | str) -> dict[str, Any]:
+    """The metadata dict stored with a decoder file (training command, seed, metrics ...)."""
+    return dict(_read_payload(Path(path)).get("metadata", {}))
+
+
+def load_decoder(path: Path | str, level: str, arch: DecoderArchitecture | None = None) -> OccupancyDecoder:
+    """Load the ``level`` decoder from ``path``, refusing a file of another level or architecture.
+
+    ``arch`` is the architecture the caller expects (default: :class:`DecoderArchitecture()`).
+    """
+    path = Path(path)
+    arch = arch or DecoderArchitecture()
+    payload = _read_payload(path)
+    if payload.get("level") != level:
+        raise NicepipeError(f"decoder weights {path} hold the {payload.get('level')!r} decoder, expected {level!r}")
+    if payload.get("architecture") != arch.as_dict() or payload.get("digest") != arch.digest(level):
+        raise NicepipeError(f"decoder weights {path} have architecture {payload.get('architecture')}, expected {arch.as_dict()}")
+    decoder = OccupancyDecoder(level, arch)
+    state = payload.get("state_dict")
+    expected = decoder.state_dict()
+    if not isinstance(state, dict) or set(state) != set(expected):
+        raise NicepipeError(f"decoder weights {path}: parameter names do not match the {level!r} decoder")
+    for key, value in state.items():
+        if not isinstance(value, Tensor) or value.shape != expected[key].shape:
+            raise NicepipeError(f"decoder weights {path}: parameter {key} has the wrong shape")
+        if not torch.isfinite(value).all():
+            raise NicepipeError(f"decoder weights {path}: parameter {key} has non-finite values")
+    decoder.load_state_dict(state)
+    return decoder
+
+
+def default_weights_dir() -> Path:
+    """The shipped weights: package data ``nicepipe.decoders``."""
+    return Path(str(resources.files("nicepipe.decoders")))
+
+
+def load_pretrained(weights_dir: Path | str | None = None, arch: DecoderArchitecture | None = None) -> dict[str, OccupancyDecoder]:
+    """The three frozen pretrained occupancy decoders ``{"coarse", "middle", "fine"}`` (eval mode,
+    ``requires_grad`` off) from ``weights_dir`` (default: the shipped package data)."""
+    folder = Path(weights_dir) if weights_dir is not None else default_weights_dir()
+    missing = [lvl for lvl in OCCUPANCY_LEVELS if not (folder / f"{lvl}.pt").is_file()]
+    if missing:
+        raise NicepipeError(
+            f"decoder weights {', '.join(f'{m}.pt' for m in missing)} missing in {folder}; "
+            "produce them with `nicepipe pretrain --level all` or pass the folder that holds them"
+        )
+    out = {}
+    for lvl in OCCUPANCY_LEVELS:
+        decoder = load_decoder(folder / f"{lvl}.pt", lvl, arch)
+        decoder.requires_grad_(False).eval()
+        out[lvl] = decoder
+    return out
