@@ -15,7 +15,7 @@ evaluated in its local frame, so a moving part carries its texture with it.
 from __future__ import annotations
 
 import colorsys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -247,7 +247,6 @@ class Room:
     wall_height: float
     free_half_extent: tuple[float, float]  # the central floor region kept free of furniture (half x, half y)
     seed: int | None = None
-    _groups: list[str] = field(default_factory=list)
 
     @property
     def bounds(self) -> np.ndarray:
