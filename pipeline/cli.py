@@ -24,6 +24,8 @@ COMMANDS: dict[str, str] = {
     "ingest": "nicepipe.pipeline.commands.ingest:ingest",
     "synth": "nicepipe.pipeline.commands.synth:synth",
     "info": "nicepipe.pipeline.commands.info:info",
+    "evaluate": "nicepipe.pipeline.commands.evaluate:evaluate",
+    "cull": "nicepipe.pipeline.commands.cull:cull",
 }
 
 
