@@ -1,0 +1,190 @@
+"""Occupancy volume rendering (paper Sec. 3.3): occupancies -> termination weights -> depth,
+depth variance and colour.
+
+With occupancy probabilities o_i at sorted distances d_i along a ray, the ray terminates at
+sample i with weight w_i = o_i ∏_{j<i} (1 − o_j); then D̂ = Σ w_i d_i, Î = Σ w_i c_i and
+D̂_var = Σ w_i (D̂ − d_i)². Weights are not normalised (as in the paper and reference code), so a
+ray through empty space renders depth 0; by default points outside the scene bound count as
+occupied (reference code: logit 100 there), so such a ray ends where it leaves the bound.
+
+The renderer takes any field — a callable from points (M, 3) to a
+:class:`~nicepipe.pipeline.scene.QueryResult` — so tests can render analytic scenes;
+:func:`render_rays` wraps a :class:`~nicepipe.pipeline.scene.SceneModel`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from nicepipe.pipeline.camera import Camera, Rays, image_rays
+from nicepipe.pipeline.sampling import SamplingConfig, sample_depths
+from nicepipe.pipeline.scene import QueryResult, SceneModel
+
+Field = Callable[[Tensor], QueryResult]
+"""points (M, 3) -> QueryResult with occupancy (M,), optionally rgb (M, 3) and coarse_occupancy (M,)."""
+
+
+@dataclass
+class RenderOutput:
+    """Per-ray renders of N rays with S samples each. ``depth``/``var``/``weights`` are the
+    requested stage's; the ``*_coarse`` ones come from the coarse level when it was evaluated
+    (stage "coarse", where they equal the main ones, or ``with_coarse``)."""
+
+    z_vals: Tensor  # (N, S) sample distances
+    depth: Tensor  # (N,)
+    var: Tensor  # (N,)
+    weights: Tensor  # (N, S)
+    color: Tensor | None = None  # (N, 3), stage "color"
+    depth_coarse: Tensor | None = None  # (N,)
+    var_coarse: Tensor | None = None  # (N,)
+    weights_coarse: Tensor | None = None  # (N, S)
+
+
+@dataclass
+class ImageRender:
+    """A rendered view: depth and variance (H, W), colour (H, W, 3) or None."""
+
+    depth: Tensor
+    var: Tensor
+    color: Tensor | None
+
+
+def termination_weights(occupancy: Tensor, eps: float = 1e-10) -> Tensor:
+    """w_i = o_i ∏_{j<i} (1 − o_j + eps) for occupancies (N, S) along sorted samples.
+
+    ``eps`` keeps the product (and its gradient) away from exact zeros after a saturated sample
+    (reference code uses 1e-10).
+    """
+    ones = torch.ones_like(occupancy[:, :1])
+    transmittance = torch.cumprod(torch.cat([ones, 1.0 - occupancy + eps], dim=1), dim=1)[:, :-1]
+    return occupancy * transmittance
+
+
+def composite(weights: Tensor, z_vals: Tensor, colors: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Depth (N,), depth variance (N,) and colour (N, 3) (None without ``colors`` (N, S, 3))."""
+    depth = (weights * z_vals).sum(dim=1)
+    var = (weights * (z_vals - depth[:, None]).square()).sum(dim=1)
+    color = None if colors is None else (weights[..., None] * colors).sum(dim=1)
+    return depth, var, color
+
+
+def _outside(points: Tensor, bound: Tensor) -> Tensor:
+    b = bound.to(points)
+    return ((points < b[0]) | (points > b[1])).any(dim=-1)
+
+
+def _render_chunk(field: Field, rays: Rays, z_vals: Tensor, occupied_outside: Tensor | None) -> RenderOutput:
+    n, s = z_vals.shape
+    points = (rays.origins[:, None, :] + rays.directions[:, None, :] * z_vals[..., None]).reshape(-1, 3)
+    q = field(points)
+    outside = None if occupied_outside is None else _outside(points, occupied_outside)
+
+    def weights_of(occ: Tensor) -> Tensor:
+        if outside is not None:
+            occ = torch.where(outside, torch.ones_like(occ), occ)
+        return termination_weights(occ.reshape(n, s))
+
+    w = weights_of(q.occupancy)
+    colors = None if q.rgb is None else q.rgb.reshape(n, s, 3)
+    depth, var, color = composite(w, z_vals, colors)
+    out = RenderOutput(z_vals, depth, var, w, color)
+    if q.coarse_occupancy is not None:
+        wc = w if q.coarse_occupancy is q.occupancy else weights_of(q.coarse_occupancy)
+        out.depth_coarse, out.var_coarse, _ = composite(wc, z_vals)
+        out.weights_coarse = wc
+    return out
+
+
+def _cat(parts: list[RenderOutput]) -> RenderOutput:
+    if len(parts) == 1:
+        return parts[0]
+    fields = {}
+    for name in RenderOutput.__dataclass_fields__:
+        values = [getattr(p, name) for p in parts]
+        fields[name] = None if values[0] is None else torch.cat(values, dim=0)
+    return RenderOutput(**fields)
+
+
+def render_rays_with_field(
+    field: Field,
+    rays: Rays,
+    bound: Tensor,
+    *,
+    sampling: SamplingConfig = SamplingConfig(),
+    perturb: bool = False,
+    generator: torch.Generator | None = None,
+    chunk: int | None = None,
+    occupied_outside: bool = True,
+) -> RenderOutput:
+    """Render ``rays`` through ``field`` inside ``bound`` (2, 3).
+
+    The whole batch is sampled first (the far bound depends on the batch's largest depth), then
+    evaluated ``chunk`` rays at a time (None: all at once), so a chunked render equals the
+    unchunked one while memory stays bounded.
+    """
+    z_vals = sample_depths(rays, bound, sampling, perturb=perturb, generator=generator)
+    outside = bound if occupied_outside else None
+    n = len(rays)
+    if n == 0 or chunk is None or chunk >= n:
+        return _render_chunk(field, rays, z_vals, outside)
+    step = max(1, int(chunk))
+    parts = [_render_chunk(field, rays[i : i + step], z_vals[i : i + step], outside) for i in range(0, n, step)]
+    return _cat(parts)
+
+
+def render_rays(
+    scene: SceneModel,
+    rays: Rays,
+    *,
+    stage: str,
+    with_coarse: bool = False,
+    sampling: SamplingConfig = SamplingConfig(),
+    perturb: bool = False,
+    generator: torch.Generator | None = None,
+    chunk: int | None = None,
+    occupied_outside: bool = True,
+) -> RenderOutput:
+    """Render ``rays`` through ``scene`` at ``stage`` ("coarse", "middle", "fine", "color");
+    ``with_coarse`` also renders the coarse level on the same samples (tracking's and bundle
+    adjustment's L_g^c). Differentiable in the scene parameters and in the rays (the pose)."""
+    return render_rays_with_field(
+        lambda points: scene.query(points, stage, with_coarse=with_coarse),
+        rays,
+        scene.bound,
+        sampling=sampling,
+        perturb=perturb,
+        generator=generator,
+        chunk=chunk,
+        occupied_outside=occupied_outside,
+    )
+
+
+@torch.no_grad()
+def render_image(
+    scene: SceneModel,
+    camera: Camera,
+    c2w: Tensor,
+    depth: Tensor | None = None,
+    *,
+    stage: str = "color",
+    sampling: SamplingConfig = SamplingConfig(),
+    chunk: int = 4096,
+    occupied_outside: bool = True,
+) -> ImageRender:
+    """Render a whole view of ``camera`` at ``c2w`` (4, 4) in bounded memory (no gradients).
+
+    ``depth`` (H, W) guides the samples as in mapping (sensor depth); without it every ray gets
+    ``sampling.n_stratified`` samples up to where it leaves the bound.
+    """
+    device = scene.device
+    c2w = torch.as_tensor(c2w, dtype=torch.float32, device=device)
+    d = None if depth is None else torch.as_tensor(depth, dtype=torch.float32, device=device)
+    rays = image_rays(camera, c2w, d)
+    out = render_rays(scene, rays, stage=stage, sampling=sampling, chunk=chunk, occupied_outside=occupied_outside)
+    h, w = camera.height, camera.width
+    color = None if out.color is None else out.color.reshape(h, w, 3)
+    return ImageRender(out.depth.reshape(h, w), out.var.reshape(h, w), color)

@@ -1,0 +1,216 @@
+"""The NICE-SLAM scene model: four feature grids + frozen occupancy decoders + a colour decoder.
+
+One query surface shared by tracking, mapping and meshing (paper Sec. 3.1):
+
+* ``"coarse"``: o⁰ = σ(10 f⁰(φ⁰(p)))
+* ``"middle"``: o¹ = σ(10 f¹(p, φ¹(p)))  (mapping's first stage)
+* ``"fine"``: o = σ(10 (f¹(p, φ¹(p)) + f²(p, [φ¹(p), φ²(p)])))
+* ``"color"``: the fine occupancy and c = g_ω(p, ψ(p))
+
+The mid features are looked up once and shared by the mid and fine decoders; grids of equal
+geometry (fine and colour) share their corner weights; the point embeddings of all decoders in
+a query come from one matrix product and one ``sin``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.decoders import (
+    OCCUPANCY_LEVELS,
+    ColorDecoder,
+    DecoderArchitecture,
+    OccupancyDecoder,
+    occupancy_from_logit,
+)
+from nicepipe.pipeline.grids import SceneGrids, check_bound
+
+STAGES = ("coarse", "middle", "fine", "color")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Grid and decoder settings of the scene model (paper Sec. 3.1 and 4; reference code defaults)."""
+
+    coarse_voxel: float = 2.0
+    """Side of a coarse-grid voxel in metres."""
+    middle_voxel: float = 0.32
+    """Side of a mid-grid voxel in metres (TUM RGB-D: 0.16)."""
+    fine_voxel: float = 0.16
+    """Side of a fine-grid voxel in metres (TUM RGB-D: 0.08)."""
+    color_voxel: float = 0.16
+    """Side of a colour-grid voxel in metres."""
+    channels: int = 32
+    """Feature channels per grid vertex."""
+    coarse_bound_enlarge: float = 2.0
+    """The coarse grid covers the scene bound scaled by this about its centre (reference code)."""
+    bound_divisible: float | None = None
+    """The scene bound is grown to a multiple of this (metres); None: the mid voxel size."""
+    init_std: float = 0.01
+    """Standard deviation of the N(0, std²) initialisation of the coarse, mid and colour grids."""
+    hidden_size: int = 32
+    """Decoder hidden width."""
+    n_blocks: int = 5
+    """Decoder fully connected blocks."""
+    skip_block: int = 2
+    """Decoder block after which the point embedding is re-injected."""
+    fourier_features: int = 93
+    """Size of the Gaussian Fourier point embedding."""
+    fourier_scale: float = 25.0
+    """Standard deviation of the Fourier matrix at initialisation."""
+    detach_middle_in_fine: bool = False
+    """Stop gradients from the fine residual into the mid features (the reference code looks the
+    mid feature up under no_grad for the fine decoder; the paper's o = o¹ + Δo does not)."""
+
+    def __post_init__(self) -> None:
+        for name in ("coarse_voxel", "middle_voxel", "fine_voxel", "color_voxel", "coarse_bound_enlarge", "init_std"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and value > 0):
+                raise NicepipeError(f"scene config: {name} must be a positive number, got {value!r}")
+        if self.bound_divisible is not None and not self.bound_divisible > 0:
+            raise NicepipeError(f"scene config: bound_divisible must be positive or null, got {self.bound_divisible!r}")
+        if self.coarse_bound_enlarge < 1:
+            raise NicepipeError(f"scene config: coarse_bound_enlarge must be >= 1, got {self.coarse_bound_enlarge}")
+        self.architecture()  # validates the decoder sizes
+
+    def architecture(self) -> DecoderArchitecture:
+        """The decoder architecture these settings imply (pretrained weights must match it)."""
+        return DecoderArchitecture(
+            hidden_size=self.hidden_size,
+            n_blocks=self.n_blocks,
+            skip_block=self.skip_block,
+            fourier_features=self.fourier_features,
+            fourier_scale=self.fourier_scale,
+            feature_dim=self.channels,
+        )
+
+
+@dataclass
+class QueryResult:
+    """What a field says about M points. ``logit``/``occupancy`` are the requested stage's; the
+    coarse ones are filled for stage "coarse" (the same tensors) or when asked ``with_coarse``."""
+
+    logit: Tensor  # (M,)
+    occupancy: Tensor  # (M,) probability in [0, 1]
+    rgb: Tensor | None = None  # (M, 3) in [0, 1], stage "color" only
+    coarse_logit: Tensor | None = None  # (M,)
+    coarse_occupancy: Tensor | None = None  # (M,)
+
+
+class SceneModel(nn.Module):
+    """Grids + decoders over a scene ``bound`` (2, 3) (or (3, 2) per-axis [min, max])."""
+
+    def __init__(
+        self,
+        bound: Tensor,
+        config: SceneConfig | None = None,
+        decoders: dict[str, OccupancyDecoder] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        """``decoders``: the pretrained ``{"coarse", "middle", "fine"}`` (see
+        :func:`~nicepipe.pipeline.decoders.load_pretrained`); they are frozen in place. ``None``
+        builds randomly initialised frozen decoders from ``generator`` (tests, the random-prior
+        baseline). The colour decoder is always freshly initialised from ``generator``."""
+        super().__init__()
+        self.config = config or SceneConfig()
+        cfg = self.config
+        arch = cfg.architecture()
+        self.grids = SceneGrids(
+            check_bound(bound),
+            coarse_voxel=cfg.coarse_voxel,
+            middle_voxel=cfg.middle_voxel,
+            fine_voxel=cfg.fine_voxel,
+            color_voxel=cfg.color_voxel,
+            channels=cfg.channels,
+            coarse_bound_enlarge=cfg.coarse_bound_enlarge,
+            bound_divisible=cfg.bound_divisible,
+            init_std=cfg.init_std,
+            generator=generator,
+        )
+        if decoders is None:
+            decoders = {lvl: OccupancyDecoder(lvl, arch, generator) for lvl in OCCUPANCY_LEVELS}
+        for lvl in OCCUPANCY_LEVELS:
+            dec = decoders.get(lvl)
+            if not isinstance(dec, OccupancyDecoder) or dec.level != lvl:
+                raise NicepipeError(f"scene model needs an OccupancyDecoder for level {lvl!r}, got {type(dec).__name__}")
+            if dec.arch != arch:
+                raise NicepipeError(f"the {lvl!r} decoder has architecture {dec.arch.as_dict()}, the scene config implies {arch.as_dict()}")
+            dec.requires_grad_(False)
+        self.coarse_decoder = decoders["coarse"]
+        self.middle_decoder = decoders["middle"]
+        self.fine_decoder = decoders["fine"]
+        self.color_decoder = ColorDecoder(arch, generator)
+
+    @property
+    def bound(self) -> Tensor:
+        """The scene bound (2, 3) after rounding up to ``bound_divisible``; rays are cut to it."""
+        return self.grids.bound
+
+    @property
+    def device(self) -> torch.device:
+        return self.grids.middle.features.device
+
+    def query(self, points: Tensor, stage: str, with_coarse: bool = False) -> QueryResult:
+        """Occupancy (and colour for "color") of world ``points`` (M, 3) at ``stage``."""
+        if stage not in STAGES:
+            raise ValueError(f"unknown stage {stage!r}; expected one of {STAGES}")
+        levels = {"coarse": (), "middle": ("middle",), "fine": ("middle", "fine"), "color": ("middle", "fine", "color")}[stage]
+        if stage == "coarse" or with_coarse:
+            levels = ("coarse",) + levels
+        feats = self.grids.interpolate(points, levels)
+        coarse_logit = coarse_occ = None
+        if "coarse" in feats:
+            coarse_logit = self.coarse_decoder(None, feats["coarse"])
+            coarse_occ = occupancy_from_logit(coarse_logit)
+        if stage == "coarse":
+            return QueryResult(coarse_logit, coarse_occ, None, coarse_logit, coarse_occ)
+
+        point_decoders = [self.middle_decoder] + ([self.fine_decoder] if "fine" in feats else [])
+        point_decoders += [self.color_decoder] if "color" in feats else []
+        embedded = self._embed(points, point_decoders)
+        logit = self.middle_decoder(points, feats["middle"], embedded[0])
+        if "fine" in feats:
+            mid = feats["middle"].detach() if self.config.detach_middle_in_fine else feats["middle"]
+            logit = logit + self.fine_decoder(points, torch.cat([mid, feats["fine"]], dim=1), embedded[1])
+        rgb = self.color_decoder(points, feats["color"], embedded[2]) if "color" in feats else None
+        return QueryResult(logit, occupancy_from_logit(logit), rgb, coarse_logit, coarse_occ)
+
+    @staticmethod
+    def _embed(points: Tensor, decoders: list[nn.Module]) -> list[Tensor]:
+        """The Fourier embeddings of several decoders: one (M, 3) x (3, k*93) product and one sin
+        per group of equal ``requires_grad`` (so the frozen decoders' embeddings never need a
+        backward pass unless the points carry a gradient, as in tracking)."""
+        mats = [d.embedding.B for d in decoders]
+        out: list[Tensor | None] = [None] * len(mats)
+        for trainable in (False, True):
+            idx = [i for i, b in enumerate(mats) if b.requires_grad == trainable]
+            if not idx:
+                continue
+            fused = torch.sin(points @ torch.cat([mats[i] for i in idx], dim=1))
+            for i, part in zip(idx, fused.split([mats[i].shape[1] for i in idx], dim=1)):
+                out[i] = part
+        return out
+
+    def requires_grad_(self, requires_grad: bool = True) -> "SceneModel":
+        """Switch gradients of the trainable groups (:meth:`param_groups`) only: the pretrained
+        occupancy decoders stay frozen, and a masked grid's frozen rows stay frozen. Tracking calls
+        ``requires_grad_(False)`` (gradients go to the pose alone), mapping ``requires_grad_(True)``."""
+        for params in self.param_groups().values():
+            for p in params:
+                p.requires_grad_(requires_grad)
+        return self
+
+    def param_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Named trainable parameters: the four grids (their frustum-selected rows when a mask is
+        set) and the colour decoder. The occupancy decoders are frozen and never listed."""
+        return {
+            "coarse": self.grids.coarse.trainable_parameters(),
+            "middle": self.grids.middle.trainable_parameters(),
+            "fine": self.grids.fine.trainable_parameters(),
+            "color": self.grids.color.trainable_parameters(),
+            "color_decoder": list(self.color_decoder.parameters()),
+        }
