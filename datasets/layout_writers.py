@@ -200,8 +200,8 @@ class _Job:
     invalid_poses: frozenset[int]
     written: WrittenSequence
 
-    def render(self, frame: int, t: float, camera: Camera | None = None, *, with_noise: bool = True):
-        return self.seq.render(camera or self.camera, t, frame=frame, with_noise=with_noise)
+    def render(self, frame: int, t: float, camera: Camera | None = None, *, with_noise: bool = True, colour: bool = True):
+        return self.seq.render(camera or self.camera, t, frame=frame, with_noise=with_noise, colour=colour)
 
     def mask(self, stem: str, view) -> None:  # noqa: ANN001 - RenderedFrame
         if self.seq.moving is not None:
@@ -238,7 +238,7 @@ def _write_scannet(job: _Job) -> None:
     colour_cam = cam.resized(wc, hc)
     for k, i in enumerate(job.seq.frames):
         t = float(job.seq.time(i))
-        view = job.render(i, t)
+        view = job.render(i, t, colour=False)
         write_rgb(fr / "color" / f"{k}.jpg", job.render(i, t, colour_cam, with_noise=False).rgb)
         write_depth_png(fr / "depth" / f"{k}.png", view.depth, job.spec.depth_scale)
         job.mask(str(k), view)
@@ -268,7 +268,7 @@ def _write_tum(job: _Job) -> None:
         jit = np.random.default_rng([seq.seed, int(i), 0x7E4]).uniform(-0.0005, 0.0005, size=2)
         td = round(TUM_EPOCH + float(seq.time(i)) + jit[0], 6)
         tr = round(td + offset + jit[1], 6)
-        depth_view = job.render(i, td - TUM_EPOCH)
+        depth_view = job.render(i, td - TUM_EPOCH, colour=False)
         rgb_view = job.render(i, tr - TUM_EPOCH, with_noise=False)
         write_rgb(job.folder / "rgb" / f"{tr:.6f}.png", rgb_view.rgb)
         write_depth_png(job.folder / "depth" / f"{td:.6f}.png", depth_view.depth, job.spec.depth_scale)

@@ -261,14 +261,17 @@ class SyntheticSequence:
         """c2w (N, 4, 4) at times (N,) seconds."""
         return self.path.poses(np.asarray(times, dtype=np.float64))
 
-    def render(self, camera: Camera, t: float, *, frame: int, with_noise: bool = True) -> RenderedFrame:
-        """The view at time ``t`` through ``camera``; noise (if enabled) drawn from (seed, frame)."""
+    def render(self, camera: Camera, t: float, *, frame: int, with_noise: bool = True, colour: bool = True) -> RenderedFrame:
+        """The view at time ``t`` through ``camera``; noise (if enabled) drawn from (seed, frame).
+
+        ``colour=False`` leaves ``rgb`` black (faster, for depth-only frames).
+        """
         moving = []
         if self.moving is not None:
             pose = self.moving.pose(t)
             if pose is not None:
                 moving.append((self.moving.caster, pose))
-        view = render_view(self.room, camera, self.path.pose(t), moving)
+        view = render_view(self.room, camera, self.path.pose(t), moving, colour=colour)
         if with_noise and self.noise is not None:
             rng = np.random.default_rng([self.seed, int(frame), 0xD3])
             view.depth = self.noise.apply(view.depth, view.cos_incidence, rng)

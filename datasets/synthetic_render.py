@@ -115,8 +115,14 @@ def render_view(
     camera: Camera,
     c2w: np.ndarray,
     moving: list[tuple[PartCaster, np.ndarray]] = (),
+    *,
+    colour: bool = True,
 ) -> RenderedFrame:
-    """Render the room (and ``moving`` parts, each a caster with its world pose) from ``c2w`` (4, 4, OpenCV axes)."""
+    """Render the room (and ``moving`` parts, each a caster with its world pose) from ``c2w`` (4, 4, OpenCV axes).
+
+    ``colour=False`` skips texturing and lighting (``rgb`` is then black): for depth-only views
+    such as TUM's depth frames, which are taken at other instants than its colour frames.
+    """
     c2w = np.asarray(c2w, dtype=np.float64)
     u, v = camera.pixel_grid()
     d_cam = camera_directions(camera, u.reshape(-1), v.reshape(-1))  # (HW, 3), z = 1
@@ -151,14 +157,15 @@ def render_view(
             placed = caster.part.with_pose(pose)
         pts, sel = points[a:b], hit_idx[a:b]
         normals[sel] = placed.normals(pts)
-        albedo[sel] = placed.shade_albedo(placed.to_local(pts))
-    colour = np.clip(albedo * _lambert(normals)[:, None], 0.0, 1.0)
-    colour[~hit] = 0.0
+        if colour:
+            albedo[sel] = placed.shade_albedo(placed.to_local(pts))
+    shaded = np.clip(albedo * _lambert(normals)[:, None], 0.0, 1.0) if colour else albedo
+    shaded[~hit] = 0.0
     unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     cos_inc = np.where(hit, np.abs(np.einsum("ij,ij->i", normals, unit)), 0.0)
     H, W = camera.height, camera.width
     return RenderedFrame(
-        rgb=np.rint(colour * 255.0).astype(np.uint8).reshape(H, W, 3),
+        rgb=np.rint(shaded * 255.0).astype(np.uint8).reshape(H, W, 3),
         depth=np.where(hit, t, 0.0).astype(np.float32).reshape(H, W),
         cos_incidence=cos_inc.reshape(H, W),
         moving_mask=on_moving.reshape(H, W),

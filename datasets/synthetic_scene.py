@@ -28,10 +28,11 @@ TEXTURE_KINDS = ("noise", "stripes", "checker")
 def rowmul(points: np.ndarray, M: np.ndarray) -> np.ndarray:
     """``points @ M`` for (N, 3) points and a (3, K) matrix, without BLAS.
 
-    numpy hands such thin products to a multithreaded BLAS, whose threads cost far more than
-    the arithmetic on a busy machine (4x slower frames measured on 2 shared cores).
+    numpy's ``@`` hands such thin products to a multithreaded BLAS, whose threads cost far more
+    than the arithmetic on a busy machine (frames 2.5x slower measured on 2 shared cores);
+    ``einsum`` without ``optimize`` runs one single-threaded loop.
     """
-    return points[:, 0, None] * M[0] + points[:, 1, None] * M[1] + points[:, 2, None] * M[2]
+    return np.einsum("ij,jk->ik", points, M)
 
 # Mesh tessellation: the chord error of a circle of radius r with n segments is
 # r (1 - cos(pi / n)), 0.6 mm for r = 0.3 m and n = 48 (spheres: 48 rings, about twice that at a facet centre).
