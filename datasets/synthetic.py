@@ -22,7 +22,6 @@ import numpy as np
 from nicepipe.datasets.synthetic_render import DepthNoise, PartCaster, RenderedFrame, render_frame, render_view, renderer_for
 from nicepipe.datasets.synthetic_scene import Part, Room, Texture, generate_room, yaw_pose
 from nicepipe.errors import NicepipeError
-from nicepipe.o3d import open3d
 from nicepipe.pipeline.camera import Camera
 from nicepipe.pipeline.poses import look_at
 
@@ -147,15 +146,14 @@ def make_camera_path(
     turn = float(rng.uniform(0.5, 1.0)) if turn_deg is None else turn_deg
     yaw_rate = np.deg2rad(turn) * fps * (1.0 if rng.uniform() < 0.5 else -1.0)
     free = np.maximum(np.asarray(room.free_half_extent, dtype=np.float64), 0.05)
-    o3d = open3d()
-    scene = renderer_for(room)._scene
+    renderer = renderer_for(room)
     t = np.arange(0.0, check_duration, 0.1)
     state = rng.bit_generator.state
     for scale in (0.6, 0.45, 0.3, 0.15, 0.05):
         rng.bit_generator.state = state  # the same path shape, only smaller
         path = CameraPath(np.zeros(2), free * scale, rng, speed=step * fps, yaw_rate=yaw_rate)
         eyes = path.eye(t)
-        dist = scene.compute_distance(o3d.core.Tensor(eyes.astype(np.float32))).numpy()
+        dist = renderer.distance(eyes)
         if not room.occupancy(eyes).any() and dist.min() >= clearance:
             return path
     raise NicepipeError(f"room of seed {room.seed}: no camera path with {clearance} m clearance fits its free space")

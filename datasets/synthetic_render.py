@@ -74,6 +74,10 @@ class RoomRenderer:
         self._part_of_geometry = np.full(max(geom_ids) + 2, -1, dtype=np.int64)
         self._part_of_geometry[np.asarray(geom_ids)] = np.arange(len(geom_ids))
 
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance (N,) from world points (N, 3) to the nearest part surface (the meshes)."""
+        return self._scene.compute_distance(open3d().core.Tensor(np.asarray(points, dtype=np.float32))).numpy().astype(np.float64)
+
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World rays (N, 3) + (N, 3) -> t_hit (N,) (inf on a miss) and part index (N,) (-1 on a miss)."""
         o3d = open3d()

@@ -168,7 +168,6 @@ def test_shading_depends_on_the_surface_not_the_viewer():
 
 def test_camera_path_is_smooth_and_stays_in_free_space():
     from nicepipe.datasets.synthetic_render import renderer_for
-    from nicepipe.o3d import open3d
 
     for seed in (0, 7):
         seq = make_sequence(seed, 90)
@@ -179,7 +178,7 @@ def test_camera_path_is_smooth_and_stays_in_free_space():
         assert 0.005 < step.min() and step.max() < 0.03, (step.min(), step.max())
         assert turn.max() < 2.0 and turn.mean() > 0.2
         assert not seq.room.occupancy(T[:, :3, 3]).any()
-        dist = renderer_for(seq.room)._scene.compute_distance(open3d().core.Tensor(T[:, :3, 3].astype(np.float32))).numpy()
+        dist = renderer_for(seq.room).distance(T[:, :3, 3])
         assert dist.min() >= 0.25
         # The view is not empty: the camera looks at the room.
         cam = Camera(40, 30, 30.0, 30.0, 19.5, 14.5)
