@@ -23,7 +23,8 @@ from nicepipe.atomic import write_text_atomic
 from nicepipe.errors import NicepipeError
 from nicepipe.tools import metrics
 from nicepipe.tools.mesh_sampling import sample_surface
-from nicepipe.tools.views import DEFAULT_VIEW_CAMERA, MeshRaycaster, sample_views
+from nicepipe.progress import progress
+from nicepipe.tools.views import DEFAULT_VIEW_CAMERA, MeshRaycaster, iter_views
 
 ALIGNMENTS = ("se3", "sim3")
 DEFAULT_MAX_DT = 0.01  # s; evo's default association window (TUM ground truth runs at 100 Hz)
@@ -206,9 +207,10 @@ def evaluate_reconstruction(
     if depth_views > 0:
         gt_cast = MeshRaycaster(gt_mesh)
         rec_cast = MeshRaycaster(rec_mesh)
-        views = sample_views(gt_cast, gt_pts, depth_views, camera=DEFAULT_VIEW_CAMERA, seed=seed + 1, min_coverage=min_coverage)
+        views = iter_views(gt_cast, gt_pts, depth_views, camera=DEFAULT_VIEW_CAMERA, seed=seed + 1, min_coverage=min_coverage)
         errors = [
-            metrics.depth_l1(rec_cast.depth(DEFAULT_VIEW_CAMERA, c2w), gt_cast.depth(DEFAULT_VIEW_CAMERA, c2w)) for c2w in views
+            metrics.depth_l1(rec_cast.depth(DEFAULT_VIEW_CAMERA, c2w), gt_depth)
+            for c2w, gt_depth in progress(views, total=depth_views, desc="depth L1", unit="view")
         ]
         out["depth_l1_cm"] = 100.0 * float(np.mean(errors))
         settings["depth_view_camera"] = DEFAULT_VIEW_CAMERA.as_dict()

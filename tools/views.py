@@ -14,6 +14,7 @@ looks into unseen space (or out of the room) is drawn again, as the paper's prot
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 
 import numpy as np
 import trimesh
@@ -73,6 +74,12 @@ class MeshRaycaster:
         normals = np.where(hit[..., None], out["primitive_normals"].numpy().astype(np.float64), 0.0)
         return t, tri, normals
 
+    def hit_distance(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Only the first-hit distance ``t`` (N,) (inf on a miss): the lean path for depth."""
+        o3d = open3d()
+        rays = np.concatenate([origins, directions], axis=-1).astype(np.float32)
+        return self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))["t_hit"].numpy()
+
     def render(self, camera: Camera, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Depth (H, W) float32 (0 = no surface), hit normals (H, W, 3) and the world ray
         directions (H, W, 3) of a pinhole camera at ``c2w`` (4, 4)."""
@@ -84,7 +91,9 @@ class MeshRaycaster:
 
     def depth(self, camera: Camera, c2w: np.ndarray) -> np.ndarray:
         """Depth image (H, W) float32 in metres along the camera z axis; 0 where no surface."""
-        return self.render(camera, c2w)[0]
+        directions, origins = image_ray_arrays(camera, c2w)
+        t = self.hit_distance(origins, directions)
+        return np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(camera.height, camera.width)
 
 
 def _up_vector(view_dir: np.ndarray, up_axis: int) -> np.ndarray:
@@ -95,7 +104,7 @@ def _up_vector(view_dir: np.ndarray, up_axis: int) -> np.ndarray:
     return up
 
 
-def sample_views(
+def iter_views(
     gt: MeshRaycaster,
     targets: np.ndarray,
     n_views: int,
@@ -108,14 +117,15 @@ def sample_views(
     min_distance: float = 0.2,
     up_axis: int = 2,
     max_tries_per_view: int = 100,
-) -> np.ndarray:
-    """``n_views`` camera poses (n_views, 4, 4) inside the scene, looking at its geometry.
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Yield ``n_views`` accepted views as (c2w (4, 4), ground-truth depth (H, W)).
 
     Each candidate puts the eye uniformly inside ``bounds`` (2, 3) (default: the ground-truth
     mesh's bounding box) shrunk by ``margin`` of its extent on each side, and looks at a random
     point of ``targets`` (M, 3) (ground-truth surface samples) at least ``min_distance`` away.
     It is kept only if the ground-truth render covers at least ``min_coverage`` of the pixels
-    (see the module docstring), so every kept view sees seen geometry only.
+    (see the module docstring), so every kept view sees seen geometry only. The acceptance
+    render is handed out with the pose, so callers need not render the ground truth again.
     """
     targets = np.asarray(targets, dtype=np.float64)
     if len(targets) == 0:
@@ -124,13 +134,13 @@ def sample_views(
     lo = box[0] + margin * (box[1] - box[0])
     hi = box[1] - margin * (box[1] - box[0])
     rng = np.random.default_rng(seed)
-    views: list[np.ndarray] = []
+    accepted = 0
     tries = 0
     limit = max_tries_per_view * n_views
-    while len(views) < n_views:
+    while accepted < n_views:
         if tries >= limit:
             raise NicepipeError(
-                f"found only {len(views)} of {n_views} views with ground-truth coverage >= {min_coverage:.0%} "
+                f"found only {accepted} of {n_views} views with ground-truth coverage >= {min_coverage:.0%} "
                 f"after {tries} tries: is the ground-truth mesh a closed room, or is min_coverage too high?"
             )
         tries += 1
@@ -142,5 +152,10 @@ def sample_views(
         c2w = poses.look_at(eye, target, _up_vector(view_dir, up_axis))
         depth = gt.depth(camera, c2w)
         if np.mean(depth > 0) >= min_coverage:
-            views.append(c2w)
-    return np.stack(views)
+            accepted += 1
+            yield c2w, depth
+
+
+def sample_views(gt: MeshRaycaster, targets: np.ndarray, n_views: int, **options) -> np.ndarray:  # noqa: ANN003
+    """The poses (n_views, 4, 4) of :func:`iter_views` (same options), without the depths."""
+    return np.stack([c2w for c2w, _ in iter_views(gt, targets, n_views, **options)])
