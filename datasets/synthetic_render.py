@@ -13,6 +13,7 @@ without view direction).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,6 +106,15 @@ class RenderedFrame:
     moving_mask: np.ndarray
 
 
+@functools.lru_cache(maxsize=8)
+def _pixel_directions(camera: Camera) -> np.ndarray:
+    """Camera-frame directions (H*W, 3), z = 1, of every pixel, row-major (cached per camera)."""
+    u, v = camera.pixel_grid()
+    d = camera_directions(camera, u.reshape(-1), v.reshape(-1))
+    d.setflags(write=False)
+    return d
+
+
 def renderer_for(room: Room) -> RoomRenderer:
     """The room's renderer, built on first use and kept on the room."""
     r = room.__dict__.get("_renderer")
@@ -128,9 +138,7 @@ def render_view(
     such as TUM's depth frames, which are taken at other instants than its colour frames.
     """
     c2w = np.asarray(c2w, dtype=np.float64)
-    u, v = camera.pixel_grid()
-    d_cam = camera_directions(camera, u.reshape(-1), v.reshape(-1))  # (HW, 3), z = 1
-    dirs = rowmul(d_cam, c2w[:3, :3].T)
+    dirs = rowmul(_pixel_directions(camera), c2w[:3, :3].T)
     origins = np.broadcast_to(c2w[:3, 3], dirs.shape).copy()
     t, part_idx = renderer_for(room).cast(origins, dirs)
     on_moving = np.zeros(len(t), dtype=bool)
@@ -163,13 +171,15 @@ def render_view(
         normals[sel] = placed.normals(pts)
         if colour:
             albedo[sel] = placed.shade_albedo(placed.to_local(pts))
-    shaded = np.clip(albedo * _lambert(normals)[:, None], 0.0, 1.0) if colour else albedo
-    shaded[~hit] = 0.0
-    unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    cos_inc = np.where(hit, np.abs(np.einsum("ij,ij->i", normals, unit)), 0.0)
+    rgb = np.zeros((len(t), 3), dtype=np.uint8)
+    if colour:
+        rgb[hit_idx] = np.rint(np.clip(albedo[hit_idx] * _lambert(normals[hit_idx])[:, None], 0.0, 1.0) * 255.0)
+    cos_inc = np.zeros(len(t))
+    dh = dirs[hit_idx]
+    cos_inc[hit_idx] = np.abs(np.einsum("ij,ij->i", normals[hit_idx], dh)) / np.sqrt(np.einsum("ij,ij->i", dh, dh))
     H, W = camera.height, camera.width
     return RenderedFrame(
-        rgb=np.rint(shaded * 255.0).astype(np.uint8).reshape(H, W, 3),
+        rgb=rgb.reshape(H, W, 3),
         depth=np.where(hit, t, 0.0).astype(np.float32).reshape(H, W),
         cos_incidence=cos_inc.reshape(H, W),
         moving_mask=on_moving.reshape(H, W),
