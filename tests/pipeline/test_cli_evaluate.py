@@ -206,3 +206,12 @@ def test_cull_errors(nicepipe, scene):
     write_tum_trajectory(scene / "away.txt", t[:1], away)
     r = nicepipe("cull", scene / "gt.ply", "--trajectory", scene / "away.txt", "--sequence", scene / "seq.h5", "--out", scene / "x.ply")
     assert r.exit_code == 1 and "removed every face" in r.stderr and not (scene / "x.ply").exists()
+
+
+def test_culling_needs_cameras_and_help_lists_the_options(nicepipe, scene):
+    r = nicepipe("evaluate", "--mesh", scene / "rec.ply", "--gt-mesh", scene / "gt.ply", "--protocol", "co-slam")
+    assert r.exit_code == 1 and "needs --trajectory and --sequence" in r.stderr
+    r = nicepipe("evaluate", "--help")
+    assert r.exit_code == 0 and "--gt-trajectory" in r.stdout and "--protocol" in r.stdout
+    r = nicepipe("cull", "--help")
+    assert r.exit_code == 0 and "co-slam" in r.stdout

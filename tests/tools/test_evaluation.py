@@ -152,3 +152,31 @@ def test_missing_ground_truth_mesh_keeps_trajectory_metrics(tmp_path):
     assert "ATE RMSE (cm)" in report and "trajectory.png" in report and "does not exist" in report
     with pytest.raises(NicepipeError, match="nothing to evaluate"):
         evaluate_files(EvaluationInputs(mesh=tmp_path / "rec.ply", gt_mesh=tmp_path / "missing.ply"))
+
+
+def test_views_that_see_unseen_space_are_resampled():
+    from nicepipe.tools.views import DEFAULT_VIEW_CAMERA, MeshRaycaster, iter_views, sample_views
+
+    # a room whose +x wall was culled away (unseen): views looking at it must be redrawn
+    full = room()
+    centres = full.triangles_center
+    open_room = full.copy()
+    open_room.update_faces(centres[:, 0] < 1.99)
+    open_room.remove_unreferenced_vertices()
+    caster = MeshRaycaster(open_room)
+    targets = open_room.triangles_center
+    views = list(iter_views(caster, targets, 8, seed=4, min_coverage=0.99))
+    assert len(views) == 8
+    for c2w, depth in views:
+        assert np.mean(depth > 0) >= 0.99
+        assert np.array_equal(depth, caster.depth(DEFAULT_VIEW_CAMERA, c2w))
+        lo, hi = caster.bounds
+        assert np.all(c2w[:3, 3] > lo) and np.all(c2w[:3, 3] < hi)  # inside the room
+    # the same seed gives the same views
+    np.testing.assert_array_equal(sample_views(caster, targets, 3, seed=4), np.stack([v for v, _ in views[:3]]))
+    # a 20 cm tile seen from 0.5 m or more never fills a 60 degree view: a clear error, not an
+    # endless loop
+    tile = floor(0.1)
+    with pytest.raises(NicepipeError, match="found only 0 of 2 views"):
+        sample_views(MeshRaycaster(tile), tile.vertices, 2, bounds=np.array([[-2, -2, 0.5], [2, 2, 2]]), margin=0.0,
+                     min_coverage=0.5, max_tries_per_view=5)
