@@ -123,6 +123,17 @@ class Rays:
         return Rays(move(self.origins), move(self.directions), move(self.pixels), move(self.depth), move(self.rgb))
 
 
+def concat_rays(parts: list[Rays]) -> Rays:
+    """One batch of the rays of several batches (depth and colour kept when all have them)."""
+    if len(parts) == 1:
+        return parts[0]
+    depth = None if any(r.depth is None for r in parts) else torch.cat([r.depth for r in parts])
+    rgb = None if any(r.rgb is None for r in parts) else torch.cat([r.rgb for r in parts])
+    return Rays(
+        torch.cat([r.origins for r in parts]), torch.cat([r.directions for r in parts]), torch.cat([r.pixels for r in parts]), depth, rgb
+    )
+
+
 def rays_from_pixels(
     camera: Camera,
     c2w: torch.Tensor,

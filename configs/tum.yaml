@@ -1,0 +1,5 @@
+# TUM RGB-D: finer grids (mid 0.16 m, fine 0.08 m), K = 10, M = M_t = 5000, mapping every frame,
+# tracking 200 iterations at 1e-2 (PAPER.md).
+scene: {middle_voxel: 0.16, fine_voxel: 0.08}
+tracking: {iters: 200, lr: 1.0e-2, pixels: 5000}
+mapping: {every: 1, pixels: 5000, window: 10}

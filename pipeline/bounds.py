@@ -1,0 +1,81 @@
+"""The scene bound when the scene config has none: derived from the data, without ground truth.
+
+NICE-SLAM's grids are dense over a hand-set bound. For sequences without one (own recordings,
+unknown scenes) nicepipe runs a quick Open3D RGB-D odometry pre-pass over every ``stride``-th
+frame, chains it from the first frame's pose, back-projects a subsample of each visited frame's
+depth, and takes the 0.5-99.5 percentile box of those points plus a margin. Ground-truth poses
+are never used (the same run is possible on a sequence without them). Geometry outside the
+bound clamps to the grid border, so a slightly small bound degrades gracefully.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from nicepipe.datasets.store import Sequence
+from nicepipe.errors import NicepipeError
+from nicepipe.o3d import open3d
+from nicepipe.pipeline.camera import backproject
+
+log = logging.getLogger(__name__)
+
+
+def _rgbd(o3d, seq: Sequence, i: int, depth_max: float):
+    color = o3d.geometry.Image(np.ascontiguousarray(seq.rgb(i)))
+    depth = o3d.geometry.Image(np.ascontiguousarray(seq.depth(i)))
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        color, depth, depth_scale=1.0, depth_trunc=depth_max, convert_rgb_to_intensity=True
+    )
+
+
+def estimate_bound(
+    seq: Sequence,
+    first_pose: np.ndarray,
+    frames: range,
+    *,
+    margin: float,
+    stride: int = 5,
+    depth_max: float = 8.0,
+    points_per_frame: int = 4000,
+) -> tuple[np.ndarray, dict]:
+    """(2, 3) bound [min, max] and a small report (frames used, odometry failures)."""
+    o3d = open3d()
+    cam = seq.camera
+    intr = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    option = o3d.pipelines.odometry.OdometryOption()
+    option.depth_max = depth_max
+    visit = list(frames)[::stride]
+    if visit[-1] != frames[-1]:
+        visit.append(frames[-1])
+    rng = np.random.default_rng(0)
+    pose = np.array(first_pose, dtype=np.float64)
+    clouds = []
+    failures = 0
+    prev = None
+    for i in visit:
+        cur = _rgbd(o3d, seq, i, depth_max)
+        if prev is not None:
+            ok, trans, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
+                cur, prev[1], intr, np.eye(4), o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), option
+            )
+            if ok:
+                pose = prev[0] @ trans  # trans maps points of `cur` into the camera frame of `prev`
+            else:
+                failures += 1
+                pose = prev[0]
+        depth = seq.depth(i)
+        depth = np.where(depth < depth_max, depth, 0.0)
+        pts = backproject(cam, depth, pose)
+        if len(pts):
+            clouds.append(pts[rng.choice(len(pts), size=min(points_per_frame, len(pts)), replace=False)])
+        prev = (pose, cur)
+    if not clouds:
+        raise NicepipeError(f"cannot derive a scene bound for {seq.path}: no frame has valid depth; set `bound` in the config")
+    pts = np.concatenate(clouds)
+    lo = np.percentile(pts, 0.5, axis=0) - margin
+    hi = np.percentile(pts, 99.5, axis=0) + margin
+    if failures:
+        log.warning("bound pre-pass: RGB-D odometry failed on %d of %d frame pairs", failures, len(visit) - 1)
+    return np.stack([lo, hi]), {"frames_used": len(visit), "odometry_failures": failures, "points": int(len(pts))}

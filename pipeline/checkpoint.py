@@ -1,0 +1,65 @@
+"""Run checkpoints: enough state to resume a lockstep run to the same result, bit for bit.
+
+A checkpoint holds the scene model's parameters and buffers, every estimated pose so far, the
+keyframe list, the observed-space mask, the tracking statistics and the random-number states.
+Optimisers are not saved because none outlives a frame: tracking and each mapping call start a
+fresh Adam (as the reference code does), so there is no optimiser state to carry over.
+Keyframe images are re-read from the sequence file by index.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import torch
+
+from nicepipe.atomic import atomic_path
+from nicepipe.errors import NicepipeError
+
+CHECKPOINT_VERSION = 1
+_NAME = re.compile(r"^frame_(\d{6})\.pt$")
+
+
+def checkpoint_dir(run: Path) -> Path:
+    return Path(run) / "checkpoints"
+
+
+def checkpoint_path(run: Path, next_frame: int) -> Path:
+    """Named by the number of frames processed (the next frame to process)."""
+    return checkpoint_dir(run) / f"frame_{next_frame:06d}.pt"
+
+
+def save_checkpoint(run: Path, next_frame: int, state: dict, keep: int = 3) -> Path:
+    """Write atomically; keep only the ``keep`` newest checkpoints (the final one is always newest)."""
+    path = checkpoint_path(run, next_frame)
+    with atomic_path(path) as tmp:
+        torch.save({"version": CHECKPOINT_VERSION, "next_frame": next_frame, **state}, tmp)
+    existing = list_checkpoints(run)
+    for old in existing[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def list_checkpoints(run: Path) -> list[Path]:
+    folder = checkpoint_dir(run)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if _NAME.match(p.name))
+
+
+def latest_checkpoint(run: Path) -> Path:
+    found = list_checkpoints(run)
+    if not found:
+        raise NicepipeError(f"run {run} has no checkpoints (looked in {checkpoint_dir(run)})")
+    return found[-1]
+
+
+def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict:
+    try:
+        state = torch.load(Path(path), map_location=map_location, weights_only=False)
+    except Exception as exc:  # torch raises many kinds on a truncated or foreign file
+        raise NicepipeError(f"checkpoint {path} cannot be read ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+        raise NicepipeError(f"checkpoint {path} is not a nicepipe checkpoint of version {CHECKPOINT_VERSION}")
+    return state

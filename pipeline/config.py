@@ -1,0 +1,186 @@
+"""The run configuration: frozen dataclasses nested under :class:`RunConfig`, read once.
+
+Layers, later ones win (issue 4): ``configs/base.yaml`` (the paper's settings) ->
+``configs/<dataset>.yaml`` -> ``configs/scenes/<dataset>/<scene>.yaml`` (bounds, camera quirks) ->
+the preset (``configs/presets/<preset>.yaml``: ``all:`` then ``<dataset>:`` sections) ->
+``--config FILE`` -> ``--set key=value``. Unknown keys and wrong types are errors naming the key.
+Each part of the SLAM system receives only its own sub-config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.config_loader import build, deep_merge, dump_yaml, parse_override, read_yaml
+from nicepipe.pipeline.sampling import SamplingConfig
+from nicepipe.pipeline.scene import SceneConfig
+
+PRESETS = ("paper", "cpu", "test")
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Camera tracking against the frozen scene (PAPER.md, "Tracking")."""
+
+    iters: int = 10
+    """optimisation iterations per frame"""
+    lr: float = 1e-3
+    """Adam learning rate of the pose parameters"""
+    rotation_lr_factor: float = 1.0
+    """learning rate of the quaternion relative to the translation (reference code option: 0.2)"""
+    pixels: int = 200
+    """pixels sampled per iteration (M_t)"""
+    ignore_edge: int = 20
+    """border of the image, in pixels, never sampled"""
+    color_weight: float = 0.5
+    """lambda_pt, weight of the photometric term"""
+    use_color: bool = True
+    """add the photometric term at all"""
+    outlier_factor: float = 10.0
+    """pixels whose loss exceeds this times the frame's median are dropped (dynamic objects)"""
+    constant_velocity: bool = True
+    """initialise from the two previous poses; else from the previous one"""
+    coarse_prediction: bool = True
+    """use the coarse level's occupancy where mid/fine have not observed the scene (paper, Sec. 3.3)"""
+    gap_seconds: float = 0.25
+    """a timestamp gap longer than this is a frame loss: no velocity, more iterations"""
+    gap_iters_factor: float = 5.0
+    """iteration multiplier for the frame after a frame loss (and for a retry after a failure)"""
+    gap_lr_factor: float = 3.0
+    """learning-rate multiplier for the frame after a frame loss (and for a retry after a failure)"""
+    min_valid_depth: float = 0.02
+    """fraction of valid depth pixels below which a frame is not tracked (pose predicted, warned)"""
+    blowup_factor: float = 20.0
+    """a final loss above this times the median of recent frames' losses counts as a failure"""
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Scene optimisation over a keyframe window (PAPER.md, "Mapping")."""
+
+    every: int = 5
+    """map every this many frames (and the first and the last frame)"""
+    iters: int = 60
+    """iterations per mapping call"""
+    first_iters: int = 1500
+    """iterations on the first frame"""
+    first_lr_factor: float = 5.0
+    """learning-rate multiplier on the first frame (reference code)"""
+    pixels: int = 1000
+    """pixels sampled per iteration over the window (M)"""
+    window: int = 5
+    """K: frames optimised together (K - 2 overlapping keyframes, the latest keyframe, the current frame)"""
+    keyframe_every: int = 50
+    """a mapped frame becomes a keyframe every this many frames (and the first)"""
+    overlap_pixels: int = 100
+    """pixels of the current frame projected into keyframes to test overlap"""
+    lr_coarse: float = 1e-3
+    lr_middle: float = 1e-1
+    lr_fine: float = 5e-3
+    lr_color: float = 5e-3
+    lr_color_decoder: float = 5e-3
+    lr_pose: float = 1e-3
+    """learning rate of keyframe poses in bundle adjustment (0 disables BA)"""
+    middle_ratio: float = 0.4
+    """first this fraction of iterations: mid grid only"""
+    fine_ratio: float = 0.6
+    """until this fraction: mid + fine grids; the rest: all grids, colour and keyframe poses"""
+    color_weight: float = 0.2
+    """lambda_p, weight of the photometric term in the last stage"""
+    optimise_coarse: bool = True
+    """optimise the coarse grid with its own depth loss in every iteration"""
+    frustum_selection: bool = True
+    """only optimise grid features inside the current view frustum"""
+    frustum_depth_margin: float = 0.5
+    """features up to this far behind the observed depth count as inside the frustum (metres)"""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run depends on; written to ``<run>/config.yaml``."""
+
+    seed: int = 0
+    """the one seed all randomness flows from"""
+    device: str = "cpu"
+    """torch device: cpu or cuda"""
+    preset: Literal["paper", "cpu", "test"] = "paper"
+    bound: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    """scene bound (min corner, max corner) in metres; None: derived from the data (see bounds.py)"""
+    bound_margin: float = 0.3
+    """margin added around a derived bound (metres)"""
+    checkpoint_every: int = 50
+    """write a checkpoint every this many frames (and at the end)"""
+    decoders: str | None = None
+    """folder of pretrained decoders; None: the weights shipped with nicepipe"""
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    perturb: bool = False
+    """jitter the stratified samples during optimisation (the reference code does not)"""
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+
+    def __post_init__(self) -> None:
+        if self.bound is not None and any(lo >= hi for lo, hi in zip(*self.bound)):
+            raise NicepipeError(f"bound: every minimum must be below its maximum, got {self.bound}")
+        if self.tracking.iters < 0 or self.mapping.iters < 1 or self.mapping.every < 1:
+            raise NicepipeError("tracking.iters must be >= 0, mapping.iters and mapping.every >= 1")
+        if self.mapping.window < 2:
+            raise NicepipeError(f"mapping.window must be at least 2, got {self.mapping.window}")
+
+
+def _config_dir():
+    return resources.files("nicepipe.configs")
+
+
+def _packaged_yaml(*parts: str) -> dict:
+    node = _config_dir().joinpath(*parts)
+    if not node.is_file():
+        return {}
+    with resources.as_file(node) as path:
+        return read_yaml(Path(path))
+
+
+def load_run_config(
+    dataset: str,
+    scene: str,
+    *,
+    preset: str,
+    config_file: Path | None = None,
+    overrides: list[str] = (),
+    extra: dict | None = None,
+) -> RunConfig:
+    """Resolve the layers into a checked :class:`RunConfig`; ``extra`` (e.g. seed, device from
+    the command line) goes on top of everything."""
+    if preset not in PRESETS:
+        raise NicepipeError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    data = _packaged_yaml("base.yaml")
+    data = deep_merge(data, _packaged_yaml(f"{dataset}.yaml"))
+    data = deep_merge(data, _packaged_yaml("scenes", dataset, f"{scene}.yaml"))
+    preset_data = _packaged_yaml("presets", f"{preset}.yaml")
+    data = deep_merge(data, preset_data.get("all", {}) or {})
+    data = deep_merge(data, preset_data.get(dataset, {}) or {})
+    if config_file is not None:
+        data = deep_merge(data, read_yaml(Path(config_file)))
+    for text in overrides:
+        data = deep_merge(data, parse_override(text))
+    data = deep_merge(data, extra or {})
+    data["preset"] = preset
+    return build(RunConfig, data)
+
+
+def load_saved_config(path: Path) -> RunConfig:
+    """A run's resolved ``config.yaml`` (for ``--resume`` and later stages)."""
+    return build(RunConfig, read_yaml(Path(path)))
+
+
+def config_yaml(config: RunConfig) -> str:
+    return dump_yaml(config)
+
+
+def replace(config, **changes):  # noqa: ANN001, ANN201 - thin alias so callers need not import dataclasses
+    return dataclasses.replace(config, **changes)

@@ -1,0 +1,169 @@
+"""Mapping: optimise the scene (and, in the last stage, the window's poses) over a keyframe
+window (paper Sec. 3.4, "Mapping"; PAPER.md for the reference code's stage split).
+
+Stages by iteration: the first ``middle_ratio`` of the iterations optimise the mid grid with the
+mid-level depth loss; until ``fine_ratio`` the mid and fine grids with the fine depth loss; the
+rest is local bundle adjustment: all grids, the colour decoder and the window's poses with
+L_g^c + L_g^f + lambda_p L_p. The coarse grid is optimised with its own depth loss in every
+iteration (reference code: its own stage; its parameters and loss are disjoint from the others,
+so summing the two losses optimises both independently).
+
+Frustum feature selection: only grid vertices inside the current view (projected into the image
+and at most ``frustum_depth_margin`` behind the observed depth there) are trainable, so features
+outside the current frustum stay bit-identical (grids.FeatureGrid.set_trainable).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nicepipe.pipeline import losses, poses
+from nicepipe.pipeline.camera import Camera, concat_rays
+from nicepipe.pipeline.config import MappingConfig
+from nicepipe.pipeline.grids import FeatureGrid
+from nicepipe.pipeline.pixels import FrameTensors, frame_rays, sample_pixels
+from nicepipe.pipeline.render import render_rays
+from nicepipe.pipeline.sampling import SamplingConfig
+from nicepipe.pipeline.scene import SceneModel
+
+GRID_LEVELS = ("coarse", "middle", "fine", "color")
+
+
+@dataclass
+class MappingResult:
+    poses: dict[int, np.ndarray]  # updated c2w of the window's frames (all of them, changed or not)
+    loss_first: float
+    loss_last: float
+    iters: int
+    seconds: float
+    trainable_fraction: dict[str, float] = field(default_factory=dict)
+
+
+def frustum_mask(grid: FeatureGrid, camera: Camera, c2w: np.ndarray, depth: Tensor, margin: float) -> Tensor:
+    """bool (V,): grid vertices that project into the image with a valid depth there and lie at
+    most ``margin`` metres behind it (in front of the surface counts as inside)."""
+    verts = grid.vertex_positions().detach()
+    R = torch.as_tensor(c2w[:3, :3], dtype=torch.float32, device=verts.device)
+    t = torch.as_tensor(c2w[:3, 3], dtype=torch.float32, device=verts.device)
+    cam = (verts - t) @ R
+    z = cam[:, 2]
+    zs = torch.where(z > 1e-6, z, torch.ones_like(z))
+    u = torch.round(camera.fx * cam[:, 0] / zs + camera.cx).to(torch.int64)
+    v = torch.round(camera.fy * cam[:, 1] / zs + camera.cy).to(torch.int64)
+    inside = (z > 1e-6) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    d = torch.zeros_like(z)
+    d[inside] = depth.to(verts.device)[v[inside], u[inside]]
+    return inside & (d > 0) & (z <= d + margin)
+
+
+def stage_of(it: int, iters: int, config: MappingConfig) -> str:
+    if it < config.middle_ratio * iters:
+        return "middle"
+    if it < config.fine_ratio * iters:
+        return "fine"
+    return "color"
+
+
+def map_window(
+    scene: SceneModel,
+    camera: Camera,
+    window: list[FrameTensors],
+    window_poses: dict[int, np.ndarray],
+    config: MappingConfig,
+    sampling: SamplingConfig,
+    generator: torch.Generator,
+    *,
+    iters: int,
+    lr_factor: float = 1.0,
+    optimise_poses: list[int] = (),
+    frustum: dict[str, Tensor] | None = None,
+    perturb: bool = False,
+) -> MappingResult:
+    """Optimise ``scene`` over ``window`` (the last entry is the current frame).
+
+    ``window_poses`` maps frame index -> c2w; poses of ``optimise_poses`` are refined in the
+    bundle-adjustment stage. ``frustum``: per grid level a trainable-vertex mask (None: all).
+    """
+    start = time.perf_counter()
+    device = scene.device
+    grids = scene.grids
+    if frustum is not None:
+        grids.set_trainable(frustum)
+    scene.requires_grad_(True)
+    groups = scene.param_groups()
+    lrs = {
+        "coarse": config.lr_coarse,
+        "middle": config.lr_middle,
+        "fine": config.lr_fine,
+        "color": config.lr_color,
+        "color_decoder": config.lr_color_decoder,
+    }
+    pose_params: dict[int, Tensor] = {}
+    ba = config.lr_pose > 0
+    for idx in optimise_poses if ba else ():
+        pose_params[idx] = (
+            poses.matrix_to_quaternion_translation_torch(torch.as_tensor(window_poses[idx])).to(torch.float32).to(device).requires_grad_(True)
+        )
+    param_list = [{"params": groups[name], "lr": lrs[name] * lr_factor, "name": name} for name in lrs]
+    if pose_params:
+        param_list.append({"params": list(pose_params.values()), "lr": config.lr_pose, "name": "poses"})
+    optimizer = torch.optim.Adam(param_list)
+    stage_groups = {
+        "middle": {"middle", "coarse"},
+        "fine": {"middle", "fine", "coarse"},
+        "color": {"coarse", "middle", "fine", "color", "color_decoder", "poses"},
+    }
+    fixed = {idx: torch.as_tensor(c2w, dtype=torch.float32, device=device) for idx, c2w in window_poses.items()}
+    per_frame = max(1, config.pixels // len(window))
+    loss_first = loss_last = float("nan")
+    for it in range(iters):
+        stage = stage_of(it, iters, config)
+        for group in optimizer.param_groups:
+            base = config.lr_pose if group["name"] == "poses" else lrs[group["name"]] * lr_factor
+            group["lr"] = base if group["name"] in stage_groups[stage] else 0.0
+        ray_parts = []
+        for frame in window:
+            if frame.index in pose_params and stage == "color":
+                c2w = poses.quaternion_translation_to_matrix_torch(pose_params[frame.index])
+            else:
+                c2w = fixed[frame.index]
+            u, v = sample_pixels(frame.depth, per_frame, 0, generator)
+            if len(u):
+                ray_parts.append(frame_rays(camera, frame, c2w, u, v))
+        if not ray_parts:
+            break
+        rays = concat_rays(ray_parts)
+        out = render_rays(
+            scene, rays, stage=stage, with_coarse=config.optimise_coarse, sampling=sampling, perturb=perturb, generator=generator
+        )
+        terms = {"depth": losses.depth_l1(out.depth, rays.depth)}
+        weights = {"depth": 1.0}
+        if config.optimise_coarse and out.depth_coarse is not None:
+            terms["depth_coarse"] = losses.depth_l1(out.depth_coarse, rays.depth)
+            weights["depth_coarse"] = 1.0
+        if stage == "color" and out.color is not None:
+            terms["color"] = losses.color_l1(out.color, rays.rgb)
+            weights["color"] = config.color_weight
+        loss = losses.weighted_sum(terms, weights)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        value = float(loss.detach())
+        if it == 0:
+            loss_first = value
+        loss_last = value
+    scene.requires_grad_(False)
+    if frustum is not None:
+        grids.set_trainable({level: None for level in frustum})
+    new_poses = {idx: np.array(c2w, dtype=np.float64) for idx, c2w in window_poses.items()}
+    with torch.no_grad():
+        for idx, p in pose_params.items():
+            new_poses[idx] = poses.orthonormalize(poses.quaternion_translation_to_matrix_torch(p).to(torch.float64).cpu().numpy())
+    fractions = {k: float(m.float().mean()) for k, m in (frustum or {}).items() if m is not None}
+    return MappingResult(new_poses, loss_first, loss_last, iters, time.perf_counter() - start, fractions)
+

@@ -1,0 +1,265 @@
+"""The lockstep scheduler: one process, a fixed schedule, reproducible to the bit on the CPU.
+
+Frame j (position in the run's frame list) is tracked, then mapped when j is the first frame,
+a multiple of ``mapping.every`` or the last frame. Tracking and mapping never run concurrently
+and every random draw comes from one ``torch.Generator`` seeded from the config, so the same
+sequence, config and seed give the same trajectory. The scheduler owns the state that outlives a
+frame (poses, keyframes, observed space, the scene) and saves it in checkpoints; tracking and
+mapping are pure optimisation steps.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nicepipe.datasets.store import Sequence
+from nicepipe.pipeline import checkpoint as ckpt
+from nicepipe.pipeline import poses
+from nicepipe.pipeline.config import RunConfig
+from nicepipe.pipeline.keyframes import Keyframes, select_window
+from nicepipe.pipeline.mapping import frustum_mask, map_window
+from nicepipe.pipeline.observed import ObservedSpace
+from nicepipe.pipeline.pixels import FrameTensors
+from nicepipe.pipeline.scene import SceneModel
+from nicepipe.pipeline.tracking import track
+
+log = logging.getLogger(__name__)
+RECENT_LOSSES = 10
+
+
+@dataclass
+class FrameRecord:
+    """One row of ``log.jsonl``."""
+
+    frame: int
+    source_index: int
+    timestamp: float
+    tracked: bool
+    loss_initial: float | None = None
+    loss_final: float | None = None
+    iters: int = 0
+    rejected_fraction: float | None = None
+    track_seconds: float = 0.0
+    mapped: bool = False
+    map_loss: float | None = None
+    map_seconds: float = 0.0
+    keyframe: bool = False
+    warnings: list[str] = field(default_factory=list)
+
+    def as_json(self) -> str:
+        def clean(v):  # noqa: ANN001, ANN202
+            return None if isinstance(v, float) and not math.isfinite(v) else v
+
+        return json.dumps({k: clean(v) for k, v in self.__dict__.items()})
+
+
+class Scheduler:
+    """Runs NICE-SLAM over ``frames`` (sequence indices) of ``seq``."""
+
+    def __init__(
+        self,
+        seq: Sequence,
+        frames: list[int],
+        config: RunConfig,
+        scene: SceneModel,
+        first_pose: np.ndarray,
+    ):
+        self.seq = seq
+        self.frames = frames
+        self.config = config
+        self.scene = scene
+        self.device = scene.device
+        self.camera = seq.camera
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.poses = np.full((len(frames), 4, 4), np.nan)
+        self.first_pose = np.array(first_pose, dtype=np.float64)
+        self.keyframes = Keyframes(config.mapping.keyframe_every)
+        self.observed = ObservedSpace(scene.grids.middle)
+        self.recent_losses: list[float] = []
+        self.next_frame = 0
+        self._frame_cache: dict[int, FrameTensors] = {}
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {
+            "scene": {k: v.detach().cpu().clone() for k, v in self.scene.state_dict().items()},
+            "poses": self.poses.copy(),
+            "frames": list(self.frames),
+            "keyframes": self.keyframes.state_dict(),
+            "observed": self.observed.state_dict(),
+            "recent_losses": list(self.recent_losses),
+            "generator": self.generator.get_state(),
+            "first_pose": self.first_pose.copy(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if list(state["frames"]) != list(self.frames):
+            raise ValueError("checkpoint was made for other frames")
+        self.scene.load_state_dict(state["scene"])
+        self.poses = np.array(state["poses"], dtype=np.float64)
+        self.keyframes.load_state_dict(state["keyframes"])
+        self.observed.load_state_dict(state["observed"])
+        self.recent_losses = list(state["recent_losses"])
+        self.generator.set_state(state["generator"])
+        self.first_pose = np.array(state["first_pose"], dtype=np.float64)
+        self.next_frame = int(state["next_frame"])
+
+    # ------------------------------------------------------------------ frames
+    def frame(self, j: int) -> FrameTensors:
+        cached = self._frame_cache.get(j)
+        if cached is not None:
+            return cached
+        i = self.frames[j]
+        f = FrameTensors.from_arrays(j, self.seq.rgb(i), self.seq.depth(i), self.device)
+        if j in self.keyframes.indices or j == self.next_frame:
+            self._frame_cache[j] = f
+        return f
+
+    def _forget_frames(self) -> None:
+        keep = set(self.keyframes.indices)
+        self._frame_cache = {j: f for j, f in self._frame_cache.items() if j in keep}
+
+    def should_map(self, j: int) -> bool:
+        return j == 0 or j % self.config.mapping.every == 0 or j == len(self.frames) - 1
+
+    # ------------------------------------------------------------------ one frame
+    def step(self, j: int) -> FrameRecord:
+        cfg = self.config
+        i = self.frames[j]
+        ts = float(self.seq.timestamps[i])
+        rec = FrameRecord(frame=j, source_index=int(self.seq.source_index[i]), timestamp=ts, tracked=False)
+        frame = self.frame(j)
+        if j == 0:
+            self.poses[0] = self.first_pose
+        else:
+            self.poses[j] = self._track(j, frame, rec)
+        if self.should_map(j):
+            if frame.valid_fraction < cfg.tracking.min_valid_depth:
+                rec.warnings.append(f"frame {j}: only {frame.valid_fraction:.1%} valid depth, not mapped")
+            else:
+                self._map(j, frame, rec)
+        return rec
+
+    def _track(self, j: int, frame: FrameTensors, rec: FrameRecord) -> np.ndarray:
+        cfg = self.config.tracking
+        prev = self.poses[j - 1]
+        prev2 = self.poses[j - 2] if j >= 2 else None
+        dt = float(self.seq.timestamps[self.frames[j]] - self.seq.timestamps[self.frames[j - 1]])
+        gap = dt > cfg.gap_seconds
+        if gap:
+            rec.warnings.append(f"frame {j}: {dt:.2f} s since the previous frame, tracking from the last pose")
+        predicted = prev if (gap or not cfg.constant_velocity) else poses.constant_velocity(prev, prev2)
+        if frame.valid_fraction < cfg.min_valid_depth:
+            rec.warnings.append(f"frame {j}: only {frame.valid_fraction:.1%} valid depth, pose predicted, not tracked")
+            return predicted
+        iters = int(round(cfg.iters * (cfg.gap_iters_factor if gap else 1.0)))
+        lr_factor = cfg.gap_lr_factor if gap else 1.0
+        result = self._run_tracking(frame, predicted, iters, lr_factor)
+        if self._failed(result.loss_final):
+            rec.warnings.append(
+                f"frame {j}: tracking loss {result.loss_final:.4g} blew up, retrying from the previous pose with more iterations"
+            )
+            retry = self._run_tracking(frame, prev, int(round(cfg.iters * cfg.gap_iters_factor)), cfg.gap_lr_factor)
+            if retry.loss_final < result.loss_final or not math.isfinite(result.loss_final):
+                result = retry
+            if self._failed(result.loss_final):
+                rec.warnings.append(f"frame {j}: tracking did not recover (loss {result.loss_final:.4g}); keeping the prediction")
+                rec.tracked, rec.iters = False, result.iters
+                return predicted
+        rec.tracked = True
+        rec.loss_initial, rec.loss_final = result.loss_initial, result.loss_final
+        rec.iters, rec.rejected_fraction, rec.track_seconds = result.iters, result.rejected_fraction, result.seconds
+        self.recent_losses = (self.recent_losses + [result.loss_final])[-RECENT_LOSSES:]
+        return result.c2w
+
+    def _run_tracking(self, frame: FrameTensors, init: np.ndarray, iters: int, lr_factor: float):
+        return track(
+            self.scene, self.camera, frame, init, self.config.tracking, self.config.sampling, self.generator,
+            observed=self.observed, iters=iters, lr_factor=lr_factor, perturb=self.config.perturb,
+        )
+
+    def _failed(self, loss: float) -> bool:
+        if not math.isfinite(loss):
+            return True
+        if len(self.recent_losses) < 3:
+            return False
+        return loss > self.config.tracking.blowup_factor * float(np.median(self.recent_losses))
+
+    def _map(self, j: int, frame: FrameTensors, rec: FrameRecord) -> None:
+        cfg = self.config.mapping
+        first = j == 0
+        self._frame_cache[j] = frame
+        window_ids = select_window(
+            self.keyframes, j, self.camera, frame.depth.cpu().numpy(), self.poses, cfg.window, cfg.overlap_pixels, self.generator
+        )
+        window = [self.frame(k) for k in window_ids]
+        masks = None
+        if cfg.frustum_selection:
+            masks = {
+                level: frustum_mask(getattr(self.scene.grids, level), self.camera, self.poses[j], frame.depth, cfg.frustum_depth_margin)
+                for level in ("middle", "fine", "color")
+            }
+        result = map_window(
+            self.scene, self.camera, window, {k: self.poses[k] for k in window_ids}, cfg, self.config.sampling, self.generator,
+            iters=cfg.first_iters if first else cfg.iters,
+            lr_factor=cfg.first_lr_factor if first else 1.0,
+            optimise_poses=[k for k in window_ids if k != 0],
+            frustum=masks,
+            perturb=self.config.perturb,
+        )
+        for k, c2w in result.poses.items():
+            self.poses[k] = c2w
+        middle = masks["middle"] if masks is not None else frustum_mask(
+            self.scene.grids.middle, self.camera, self.poses[j], frame.depth, cfg.frustum_depth_margin
+        )
+        self.observed.mark(middle)
+        rec.mapped, rec.map_loss, rec.map_seconds = True, result.loss_last, result.seconds
+        if self.keyframes.should_add(j, first):
+            self.keyframes.add(j)
+            rec.keyframe = True
+        self._forget_frames()
+
+    # ------------------------------------------------------------------ the loop
+    def run(
+        self,
+        run_dir: Path,
+        *,
+        on_frame: Callable[[FrameRecord], None] | None = None,
+        stop_after: int | None = None,
+    ) -> None:
+        """Process frames from ``next_frame`` to the end (or ``stop_after`` frames, for tests of
+        resuming), writing checkpoints every ``checkpoint_every`` frames and at the end."""
+        from nicepipe.progress import progress
+
+        n = len(self.frames)
+        end = n if stop_after is None else min(n, self.next_frame + stop_after)
+        bar = progress(total=n, desc="reconstruct", unit="frame")
+        bar.update(self.next_frame)
+        start = time.perf_counter()
+        done = 0
+        while self.next_frame < end:
+            j = self.next_frame
+            rec = self.step(j)
+            for w in rec.warnings:
+                log.warning(w)
+            self.next_frame = j + 1
+            done += 1
+            if on_frame is not None:
+                on_frame(rec)
+            if self.next_frame % self.config.checkpoint_every == 0 or self.next_frame == end:
+                ckpt.save_checkpoint(run_dir, self.next_frame, self.state_dict())
+            bar.update(1)
+            postfix = {"fps": f"{done / max(time.perf_counter() - start, 1e-9):.2f}"}
+            if rec.loss_final is not None:
+                postfix["loss"] = f"{rec.loss_final:.4f}"
+            bar.set_postfix(postfix)
+        bar.close()

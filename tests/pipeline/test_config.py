@@ -1,0 +1,72 @@
+"""Layered run configuration: defaults, dataset files, presets, overrides, errors."""
+
+from __future__ import annotations
+
+import pytest
+
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.config import RunConfig, config_yaml, load_run_config, load_saved_config
+
+
+def test_paper_defaults_follow_the_paper():
+    cfg = load_run_config("replica", "room0", preset="paper")
+    assert cfg.tracking.iters == 10 and cfg.tracking.pixels == 200 and cfg.tracking.lr == 1e-3
+    assert cfg.mapping.pixels == 1000 and cfg.mapping.window == 5 and cfg.mapping.every == 5
+    assert cfg.mapping.lr_middle == 0.1 and cfg.mapping.lr_fine == 5e-3 and cfg.mapping.color_weight == 0.2
+    assert cfg.scene.middle_voxel == 0.32 and cfg.scene.fine_voxel == 0.16
+    tum = load_run_config("tum", "fr1_desk", preset="paper")
+    assert tum.scene.middle_voxel == 0.16 and tum.scene.fine_voxel == 0.08
+    assert tum.tracking.iters == 200 and tum.tracking.pixels == 5000 and tum.mapping.every == 1
+    assert load_run_config("cofusion", "x", preset="paper").mapping.lr_pose == 0.0
+
+
+def test_layers_apply_in_order(tmp_path):
+    extra = tmp_path / "mine.yaml"
+    extra.write_text("mapping:\n  iters: 7\ntracking:\n  iters: 3\n")
+    cfg = load_run_config("tum", "s", preset="cpu", config_file=extra, overrides=["tracking.iters=4", "seed=9"])
+    assert cfg.mapping.iters == 7  # --config over the preset
+    assert cfg.tracking.iters == 4  # --set over --config
+    assert cfg.seed == 9 and cfg.preset == "cpu"
+    assert cfg.scene.fine_voxel == 0.08  # dataset file kept under the preset
+
+
+def test_inherit_from(tmp_path):
+    (tmp_path / "parent.yaml").write_text("mapping: {iters: 11, pixels: 123}\n")
+    (tmp_path / "child.yaml").write_text("inherit_from: parent.yaml\nmapping: {iters: 12}\n")
+    cfg = load_run_config("replica", "s", preset="paper", config_file=tmp_path / "child.yaml")
+    assert (cfg.mapping.iters, cfg.mapping.pixels) == (12, 123)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("mapping.iter=3", "unknown config key mapping.iter"),
+        ("nonsense=1", "unknown config key nonsense"),
+        ("mapping.iters=lots", "mapping.iters: expected an integer"),
+        ("tracking.use_color=3", "tracking.use_color: expected true or false"),
+        ("bound=[[0,0,0],[1,1]]", "bound"),
+        ("mapping.window=1", "mapping.window"),
+        ("noequals", "expected KEY=VALUE"),
+    ],
+)
+def test_bad_values_name_the_key(override, message):
+    with pytest.raises(NicepipeError, match=message.replace("[", r"\[")):
+        load_run_config("replica", "s", preset="paper", overrides=[override])
+
+
+def test_resolved_config_round_trips(tmp_path):
+    cfg = load_run_config("tum", "s", preset="test", overrides=["bound=[[0,0,0],[1,2,3]]"])
+    path = tmp_path / "config.yaml"
+    path.write_text(config_yaml(cfg))
+    again = load_saved_config(path)
+    assert again == cfg
+    assert isinstance(again, RunConfig) and again.bound == ((0.0, 0.0, 0.0), (1.0, 2.0, 3.0))
+
+
+def test_bad_yaml_file_is_named(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("mapping: [unclosed\n")
+    with pytest.raises(NicepipeError, match="bad.yaml"):
+        load_run_config("replica", "s", preset="paper", config_file=bad)
+    with pytest.raises(NicepipeError, match="does not exist"):
+        load_run_config("replica", "s", preset="paper", config_file=tmp_path / "missing.yaml")
