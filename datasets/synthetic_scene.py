@@ -387,6 +387,21 @@ def _furniture(kind: str, name: str, rng: np.random.Generator, colour: np.ndarra
 FURNITURE_KINDS = ("cabinet", "barrel", "ball", "bed", "table", "shelf")
 
 
+def _place(spec, rng, lx, ly, free, margin, placed, parts) -> bool:  # noqa: ANN001 - internal helper
+    """Rejection-sample a spot in the furniture band that clashes with nothing placed; add the parts."""
+    radius, build = spec
+    for _ in range(100):
+        x = rng.uniform(-lx / 2 + margin + radius, lx / 2 - margin - radius)
+        y = rng.uniform(-ly / 2 + margin + radius, ly / 2 - margin - radius)
+        in_free = abs(x) < free[0] + radius and abs(y) < free[1] + radius
+        clash = any(np.hypot(x - px, y - py) < radius + pr + 0.05 for px, py, pr in placed)
+        if not in_free and not clash:
+            placed.append((x, y, radius))
+            parts.extend(build(x, y, rng.uniform(0.0, 2 * np.pi)))
+            return True
+    return False
+
+
 def generate_room(
     seed: int,
     *,
@@ -425,19 +440,10 @@ def generate_room(
     hue0 = rng.uniform()
     placed: list[tuple[float, float, float]] = []
     for k in range(count):
-        kind = str(rng.choice(FURNITURE_KINDS, p=[0.22, 0.15, 0.13, 0.1, 0.22, 0.18]))
         colour = _colour(rng, hue0 + 0.618034 * k)
-        spec = _furniture(kind, f"{kind}{k}", rng, colour, max_radius=(band - margin) / 2)
-        if spec is None:
-            continue
-        radius, build = spec
-        for _ in range(100):
-            x = rng.uniform(-lx / 2 + margin + radius, lx / 2 - margin - radius)
-            y = rng.uniform(-ly / 2 + margin + radius, ly / 2 - margin - radius)
-            in_free = abs(x) < free[0] + radius and abs(y) < free[1] + radius
-            clash = any(np.hypot(x - px, y - py) < radius + pr + 0.05 for px, py, pr in placed)
-            if not in_free and not clash:
-                placed.append((x, y, radius))
-                parts.extend(build(x, y, rng.uniform(0.0, 2 * np.pi)))
+        for _attempt in range(4):  # an object that does not fit (too big, no free spot) is swapped for another
+            kind = str(rng.choice(FURNITURE_KINDS, p=[0.22, 0.15, 0.13, 0.1, 0.22, 0.18]))
+            spec = _furniture(kind, f"{kind}{k}", rng, colour, max_radius=(band - margin) / 2)
+            if spec is not None and _place(spec, rng, lx, ly, free, margin, placed, parts):
                 break
     return Room(parts, (lx, ly), height, free, seed)
