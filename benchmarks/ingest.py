@@ -1,11 +1,14 @@
 """Ingest speed: frames/s for a 300-frame 640x480 TUM-layout sequence (issue 2's target: >= 40 on 2 cores).
 
-The sequence comes from ``nicepipe synth``'s writer (``nicepipe.datasets.layout_writers``) when
-it is available, else from a built-in generator of textured colour and smooth depth images in
-the TUM layout. Only ``ingest()`` is timed (PNG decoding, association, undistortion, resize,
-crop and the HDF5 write), best of ``--repeat`` runs. Prints a JSON line last.
+The sequence comes from a built-in generator of textured colour and smooth depth images in the
+TUM layout (PNG sizes like real TUM frames), or with ``--generator synth`` from ``nicepipe
+synth``'s writer (``nicepipe.datasets.layout_writers``; ray-cast scenes, minutes to render 300
+frames at 640x480 here). Only ``ingest()`` is timed (PNG decoding, association, undistortion,
+resize, crop and the HDF5 write), best of ``--repeat`` runs. Besides wall-clock frames/s it
+reports the process CPU time per frame and the load average, because the machine's 2 cores are
+shared: frames/s alone says little when other jobs hold the cores.
 
-    python benchmarks/ingest.py [--frames 300] [--repeat 2] [--generator auto|synth|textured]
+    python benchmarks/ingest.py [--frames 300] [--repeat 2] [--generator textured|synth]
 """
 
 from __future__ import annotations
@@ -59,16 +62,11 @@ def textured_tum(folder: Path, n: int, seed: int = 0) -> None:
 
 
 def make_source(folder: Path, n: int, generator: str) -> str:
-    if generator in ("auto", "synth"):
-        try:
-            from nicepipe.datasets.layout_writers import synthesize
+    if generator == "synth":
+        from nicepipe.datasets.layout_writers import synthesize
 
-            synthesize("tum", folder, n_frames=n, size=(W, H), seed=0)
-            return "synth"
-        except Exception as exc:  # noqa: BLE001 - fall back to the built-in generator
-            if generator == "synth":
-                raise
-            print(f"nicepipe synth unavailable ({type(exc).__name__}: {exc}); using textured images", file=sys.stderr)
+        synthesize("tum", folder, n_frames=n, size=(W, H), seed=0)
+        return "synth"
     textured_tum(folder, n)
     return "textured"
 
@@ -77,7 +75,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=2)
-    ap.add_argument("--generator", choices=["auto", "synth", "textured"], default="auto")
+    ap.add_argument("--generator", choices=["textured", "synth"], default="textured")
     args = ap.parse_args()
     set_quiet(True)
     with tempfile.TemporaryDirectory(prefix="nicepipe_bench_") as tmp:
@@ -85,19 +83,23 @@ def main() -> None:
         t = time.perf_counter()
         used = make_source(src, args.frames, args.generator)
         print(f"generated {args.frames} frames ({used}) in {time.perf_counter() - t:.1f} s", file=sys.stderr)
-        times = []
+        times, cpu = [], []
         for r in range(args.repeat):
             ws = Path(tmp) / f"ws{r}"
+            c = time.process_time()
             t = time.perf_counter()
             # scene "fr1_bench": the fr1 camera and distortion, so undistortion is timed too
             # (a synth folder's camera.json takes precedence and has no distortion).
             ingest("tum", "fr1_bench", workspace=ws, src=src)
             times.append(time.perf_counter() - t)
-            print(f"run {r}: {times[-1]:.2f} s", file=sys.stderr)
+            cpu.append(time.process_time() - c)
+            print(f"run {r}: {times[-1]:.2f} s wall, {cpu[-1]:.2f} s CPU", file=sys.stderr)
         best = min(times)
         print(json.dumps({
             "benchmark": "ingest", "layout": "tum", "frames": args.frames, "size": f"{W}x{H}", "generator": used,
-            "cpu_count": os.cpu_count(), "seconds": round(best, 3), "frames_per_s": round(args.frames / best, 1),
+            "cpu_count": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2),
+            "cpu_ms_per_frame": round(1000 * min(cpu) / args.frames, 1), "seconds": round(best, 3),
+            "frames_per_s": round(args.frames / best, 1),
         }))
 
 

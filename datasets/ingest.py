@@ -177,10 +177,14 @@ def ingest(
         folder = Path(src)
         if not folder.is_dir():
             raise NicepipeError(f"source folder {folder} does not exist")
-    elif download:
-        folder = download_scene(dataset, scene, raw_dataset_dirs(dataset, workspace)[0])
     else:
-        folder = find_source(dataset, scene, workspace)
+        try:
+            folder = find_source(dataset, scene, workspace)
+        except NicepipeError:
+            if not download:
+                raise
+            # into $NICEPIPE_RAW/<dataset> when set, else <workspace>/raw/<dataset>
+            folder = download_scene(dataset, scene, raw_dataset_dirs(dataset, workspace)[0])
 
     settings = known_scenes.dataset_defaults(dataset).preprocessing
     layout = READERS[dataset](folder, settings)

@@ -171,6 +171,14 @@ def test_size_mismatch_is_reported(nicepipe, workspace, server, tum_entry, monke
     assert not list(workspace.rglob("*.h5"))
 
 
+def test_download_skipped_when_the_scene_is_already_raw(nicepipe, workspace, server, tum_entry, tmp_path, monkeypatch):
+    raw = tmp_path / "raw_env"
+    make_tum(raw / "tum" / "rgbd_dataset_freiburg1_tiny", n=2, camera=CAM)
+    monkeypatch.setenv("NICEPIPE_RAW", str(raw))
+    assert nicepipe("ingest", "tum", "fr1_tiny", "--download").exit_code == 0
+    assert server.requests == [] and len(Sequence(workspace / "sequences/tum/fr1_tiny.h5")) == 2
+
+
 def test_missing_file_on_server(nicepipe, workspace, server, monkeypatch):
     monkeypatch.setitem(known_scenes.DOWNLOADS, ("tum", "fr1_gone"), Archive(f"{server.url}/gone.tgz", "x"))
     r = nicepipe("ingest", "tum", "fr1_gone", "--download")
