@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "info": "nicepipe.pipeline.commands.info:info",
     "evaluate": "nicepipe.pipeline.commands.evaluate:evaluate",
     "cull": "nicepipe.pipeline.commands.cull:cull",
+    "reference": "nicepipe.pipeline.commands.reference:reference",
 }
 
 

@@ -59,6 +59,8 @@ class FragmentSettings:
     max_loop_deviation_deg: float = 20.0
     """A keyframe edge farther than this from the chained odometry is a false match, not drift."""
     min_fragment_points: int = 1000
+    odometry_downscale: int = 1
+    """Run RGB-D odometry on images shrunk by this integer factor (2: about 4x faster)."""
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -66,6 +68,8 @@ class FragmentSettings:
             raise NicepipeError(f"fragment size must be at least 2 frames, got {self.frames_per_fragment}")
         if self.keyframe_interval < 1:
             raise NicepipeError(f"keyframe interval must be at least 1, got {self.keyframe_interval}")
+        if self.odometry_downscale not in (1, 2, 4):
+            raise NicepipeError(f"odometry downscale must be 1, 2 or 4, got {self.odometry_downscale}")
 
 
 @dataclass
@@ -123,8 +127,11 @@ class _Frames:
     def __init__(self, seq: Sequence, settings: FragmentSettings):
         o3d = open3d()
         self.o3d, self.seq, self.settings = o3d, seq, settings
+        f = settings.odometry_downscale
         cam = seq.camera
-        self.intrinsic = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+        self.odometry_size = (cam.width // f, cam.height // f)
+        small = cam.resized(*self.odometry_size) if f > 1 else cam
+        self.intrinsic = o3d.camera.PinholeCameraIntrinsic(small.width, small.height, small.fx, small.fy, small.cx, small.cy)
         self._rgbd: dict[int, object] = {}
         self._features: dict[int, tuple] = {}
         self._orb = cv2.ORB_create(nfeatures=settings.orb_features, scaleFactor=1.2, nlevels=8)
@@ -137,8 +144,17 @@ class _Frames:
     def rgbd(self, i: int):
         if i not in self._rgbd:
             o3d = self.o3d
-            colour = o3d.geometry.Image(np.ascontiguousarray(self.seq.rgb(i)))
-            depth = o3d.geometry.Image(np.ascontiguousarray(self.depth(i)))
+            rgb, depth = self.seq.rgb(i), self.depth(i)
+            f = self.settings.odometry_downscale
+            if f > 1:
+                # Block averages: the small image's pixel centres are where Camera.resized puts them;
+                # a depth block with a hole becomes a hole (no mixing across edges into missing data).
+                w, h = self.odometry_size
+                rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+                blocks = depth[: h * f, : w * f].reshape(h, f, w, f)
+                depth = np.where((blocks > 0).all(axis=(1, 3)), blocks.mean(axis=(1, 3)), 0).astype(np.float32)
+            colour = o3d.geometry.Image(np.ascontiguousarray(rgb))
+            depth = o3d.geometry.Image(np.ascontiguousarray(depth))
             self._rgbd[i] = o3d.geometry.RGBDImage.create_from_color_and_depth(
                 colour, depth, depth_scale=1.0, depth_trunc=self.settings.depth_max, convert_rgb_to_intensity=True
             )

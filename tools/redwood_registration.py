@@ -44,7 +44,7 @@ class RegistrationSettings:
     edge_prune_threshold: float = 0.25
     min_overlap: float = 0.3
     """A global match needs this fraction of the smaller cloud's points in correspondence."""
-    ransac_iterations: int = 1_000_000
+    ransac_iterations: int = 100_000
     ransac_confidence: float = 0.999
     max_neighbour_jump_m: float = 0.1
     max_neighbour_jump_deg: float = 5.0

@@ -274,3 +274,15 @@ def run_colmap_reference(
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
+
+
+def make_colmap_reference(workspace: Path, sequence_path: Path, settings: ColmapSettings = ColmapSettings(), *, device: str = "cpu") -> tuple[Path, ReferenceResult]:
+    """``nicepipe reference colmap``: run the reference and publish it; returns the folder and the result."""
+    from nicepipe.tools.references import write_reference
+
+    result = run_colmap_reference(sequence_path, settings, device=device)
+    try:
+        seq = Sequence(sequence_path)
+        return write_reference(workspace, seq.dataset, seq.scene, result, sequence_path=sequence_path), result
+    finally:
+        result.cleanup()

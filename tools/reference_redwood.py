@@ -64,6 +64,8 @@ def run_redwood_reference(sequence_path: Path, settings: RedwoodSettings = Redwo
     steps.step("sequence", f"{n} frames of {seq.name} in {len(ranges)} fragment(s)", frames=n, fragments=[list(r) for r in ranges])
 
     fragments = build_fragments(seq, settings.fragments, device)
+    if [(f.start, f.stop) for f in fragments] != ranges:
+        raise NicepipeError("redwood fragments: the fragments built do not cover the planned frame ranges")
     for f in fragments:
         steps.step("fragment", f"fragment {f.index}: frames {f.start}-{f.stop - 1}", **f.stats)
 
@@ -91,3 +93,12 @@ def run_redwood_reference(sequence_path: Path, settings: RedwoodSettings = Redwo
         log=steps,
         settings=asdict(settings),
     )
+
+
+def make_redwood_reference(workspace: Path, sequence_path: Path, settings: RedwoodSettings = RedwoodSettings(), *, device: str = "cpu") -> tuple[Path, ReferenceResult]:
+    """``nicepipe reference redwood``: run the reference and publish it; returns the folder and the result."""
+    from nicepipe.tools.references import write_reference
+
+    result = run_redwood_reference(sequence_path, settings, device=device)
+    seq = Sequence(sequence_path)
+    return write_reference(workspace, seq.dataset, seq.scene, result, sequence_path=sequence_path), result

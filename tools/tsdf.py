@@ -130,7 +130,9 @@ class TSDFVolume:
         self.frames += 1
 
     def _weight_threshold(self) -> float:
-        return float(min(self.settings.weight_threshold, max(1, self.frames)))
+        # Open3D keeps voxels whose weight exceeds the threshold; a voxel seen by every frame has
+        # weight = frames, so cap just below that.
+        return float(min(self.settings.weight_threshold, max(0.5, self.frames - 0.5)))
 
     def mesh(self, stage: str = "TSDF fusion"):
         """The zero level set as a legacy ``open3d.geometry.TriangleMesh`` with vertex colours and normals."""
