@@ -41,7 +41,8 @@ def _fmt(value) -> str:  # noqa: ANN001
 
 
 def _rows(result: dict) -> list[tuple[str, str]]:
-    return [(label, _fmt(result[key])) for key, label in METRIC_LABELS if key in result]
+    """Rows of the metrics that have a value; missing groups are listed under "unavailable"."""
+    return [(label, _fmt(result[key])) for key, label in METRIC_LABELS if result.get(key) is not None]
 
 
 def _text_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:

@@ -79,7 +79,8 @@ RESULT = {
 
 def test_terminal_table_and_markdown_report():
     table = terminal_table(RESULT)
-    assert "ATE RMSE (cm)" in table and "1.234" in table and "n/a" in table and "17" in table
+    assert "ATE RMSE (cm)" in table and "1.234" in table and "17" in table
+    assert "Completion (cm)" not in table  # no value: the reason is listed instead
     assert "reconstruction metrics unavailable: no ground-truth mesh given" in table
     md = markdown_report(RESULT, ["trajectory.png"])
     assert "| ATE RMSE (cm) | 1.234 |" in md and "![trajectory](trajectory.png)" in md
