@@ -169,3 +169,15 @@ def test_synth_command_is_deterministic_and_atomic(nicepipe, tmp_path: Path):
     r = nicepipe("synth", "--layout", "replica", "--out", tmp_path / "c", "--frames", 4, "--drop", "0:4")
     assert r.exit_code == 1 and "--drop" in r.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "ws"]
+
+
+@pytest.mark.parametrize("layout", ["replica", "scannet", "cofusion", "apartment"])
+def test_same_arguments_give_bit_identical_folders(tmp_path: Path, layout: str):
+    for out in ("a", "b"):
+        synthesize(layout, tmp_path / out, n_frames=3, size=(48, 36), seed=4, noise=True, dynamic=True)
+    a, b = tmp_path / "a", tmp_path / "b"
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
+    synthesize(layout, tmp_path / "c", n_frames=3, size=(48, 36), seed=5, noise=True, dynamic=True)
+    assert (a / "gt_mesh.ply").read_bytes() != (tmp_path / "c" / "gt_mesh.ply").read_bytes()
