@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from collections import deque
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -204,23 +205,29 @@ def ingest(
     steps += pre.steps
     steps.append({"step": "camera", "from": cam.origin, "source": cam.camera.as_dict(), "source_depth_scale": cam.depth_scale})
     store_scale = known_scenes.FLOAT_DEPTH_STORE_SCALE if layout.depth_format == "exr" else cam.depth_scale
-    has_pose = layout.has_pose
 
     with SequenceWriter(
         out, dataset=dataset, scene=scene, camera=pre.output_camera, depth_scale=store_scale, source=str(folder.resolve()),
-        preprocess=steps, has_pose=has_pose, expected_frames=len(chosen),
-    ) as writer, ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
-        pending: deque[Future] = deque()
-        todo = iter(chosen)
-        window = 2 * pool._max_workers + 2
-        bar = progress(total=len(chosen), desc=f"ingest {dataset}/{scene}", unit="frame")
-        with bar:
-            for f in todo:
-                pending.append(pool.submit(_load, f, layout, cam.depth_scale, pre))
-                if len(pending) >= window:
-                    writer.append(pending.popleft().result())
-                    bar.update(1)
-            while pending:
-                writer.append(pending.popleft().result())
-                bar.update(1)
+        preprocess=steps, has_pose=layout.has_pose, expected_frames=len(chosen),
+    ) as writer, progress(total=len(chosen), desc=f"ingest {dataset}/{scene}", unit="frame") as bar:
+        for frame in decode_in_order(chosen, lambda f: _load(f, layout, cam.depth_scale, pre)):
+            writer.append(frame)
+            bar.update(1)
     return out
+
+
+def decode_in_order(frames: list[SourceFrame], load: Callable[[SourceFrame], Frame], workers: int | None = None) -> Iterator[Frame]:
+    """``load`` each frame on a thread pool, yielding results in order with a bounded read-ahead
+    (memory stays at a few frames). If the consumer stops early, queued work is cancelled."""
+    workers = workers or max(1, min(4, os.cpu_count() or 1))
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ingest-decode")
+    pending: deque[Future] = deque()
+    try:
+        for f in frames:
+            pending.append(pool.submit(load, f))
+            if len(pending) > 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
