@@ -122,32 +122,35 @@ class _PointFeatureMLP(nn.Module):
         """``points`` (N, 3), ``features`` (N, c_dim) -> (N, out_dim); ``embedded`` (N, m) may be
         passed when the caller computed the embedding already (SceneModel fuses them).
 
-        Computed without materialising the skip concatenation: the skip layer's weight is split
-        into its embedding and hidden columns, and the embedding part is evaluated together with
-        the first layer; all per-layer feature injections are one matrix product. The result is
-        the plain ``cat([e, h]) @ W.T`` network (memory traffic dominates on the CPU).
+        The network is h_i = relu(W_i h_{i-1} + b_i) + (F_i c + f_i), with [e, h] at the skip.
+        Every consumer of h_i is linear, so the feature term is folded into the next layer:
+        W_{i+1} h_i = W_{i+1} relu(.) + (W_{i+1} F_i) c + W_{i+1} f_i. All folded feature terms
+        come from one matrix product of the feature, the embedding terms (first layer and the
+        skip layer's embedding columns) from one product of the embedding, and each layer is then
+        a single ``addmm`` on top of its precomputed term. Same function as the plain network
+        (up to float rounding), with far fewer passes over (N, 32) tensors, which dominate on
+        the CPU; there is no concatenation at the skip.
         """
         e = self.embedding(points) if embedded is None else embedded
-        m, skip_layer = e.shape[1], self.layers[self.skip + 1]
-        first = self.layers[0]
-        pre = F.linear(
+        m, n, skip = e.shape[1], len(self.layers), self.skip
+        # the matrix that consumes h_i: the next layer (its hidden columns at the skip), then the output
+        consumers = [self.layers[i + 1].weight[:, m:] if i == skip else self.layers[i + 1].weight for i in range(n - 1)]
+        consumers.append(self.output.weight)
+        consumer_bias = [self.layers[i + 1].bias for i in range(n - 1)] + [self.output.bias]
+        fold_w = torch.cat([consumers[i] @ self.feature_layers[i].weight for i in range(n)], dim=0)
+        fold_b = torch.cat([consumers[i] @ self.feature_layers[i].bias + consumer_bias[i] for i in range(n)], dim=0)
+        from_feature = F.linear(features, fold_w, fold_b).split([w.shape[0] for w in consumers], dim=1)
+        first, skip_layer = self.layers[0], self.layers[skip + 1]
+        from_embedding = F.linear(
             e,
             torch.cat([first.weight, skip_layer.weight[:, :m]], dim=0),
-            torch.cat([first.bias, skip_layer.bias], dim=0),
-        )
-        pre_first, pre_skip = pre.chunk(2, dim=1)
-        w = torch.cat([l.weight for l in self.feature_layers], dim=0)
-        b = torch.cat([l.bias for l in self.feature_layers], dim=0)
-        injected = F.linear(features, w, b).chunk(len(self.layers), dim=1)
-        h = F.relu(pre_first) + injected[0]
-        for i in range(1, len(self.layers)):
-            layer = self.layers[i]
-            if i == self.skip + 1:
-                z = torch.addmm(pre_skip, h, layer.weight[:, m:].T)
-            else:
-                z = F.linear(h, layer.weight, layer.bias)
-            h = F.relu(z) + injected[i]
-        return self.output(h)
+            torch.cat([first.bias, torch.zeros_like(skip_layer.bias)], dim=0),
+        ).split([first.out_features, skip_layer.out_features], dim=1)
+        r = torch.relu(from_embedding[0])
+        for i in range(1, n):
+            pre = from_feature[i - 1] + from_embedding[1] if i == skip + 1 else from_feature[i - 1]
+            r = torch.relu_(torch.addmm(pre, r, consumers[i - 1].T))
+        return torch.addmm(from_feature[n - 1], r, consumers[n - 1].T)
 
 
 class _FeatureOnlyMLP(nn.Module):
@@ -165,11 +168,22 @@ class _FeatureOnlyMLP(nn.Module):
         _init_linear(self.output, 1.0, generator)
 
     def forward(self, features: Tensor) -> Tensor:
-        h = features
-        for i, layer in enumerate(self.layers):
-            h = F.relu(layer(h))
-            if i == self.skip:
-                h = torch.cat([features, h], dim=1)
+        """(N, c_dim) -> (N, out_dim). The skip layer's feature columns are evaluated together
+        with the first layer, so the concatenation [c, h] is never built (as in the point MLP)."""
+        c_dim = features.shape[1]
+        first, skip_layer = self.layers[0], self.layers[self.skip + 1]
+        pre_first, pre_skip = F.linear(
+            features,
+            torch.cat([first.weight, skip_layer.weight[:, :c_dim]], dim=0),
+            torch.cat([first.bias, skip_layer.bias], dim=0),
+        ).split([first.out_features, skip_layer.out_features], dim=1)
+        h = torch.relu(pre_first)
+        for i in range(1, len(self.layers)):
+            layer = self.layers[i]
+            if i == self.skip + 1:
+                h = torch.relu_(torch.addmm(pre_skip, h, layer.weight[:, c_dim:].T))
+            else:
+                h = torch.relu_(F.linear(h, layer.weight, layer.bias))
         return self.output(h)
 
 

@@ -1,0 +1,173 @@
+"""Speed and memory of one forward + backward pass of the scene model and renderer (CPU default).
+
+* mapping batch: 1000 rays x 48 samples (32 stratified + 16 around the depth), coarse and fine
+  depth and colour rendered (stage "color" with coarse), loss L_g^c + L_g^f + 0.2 L_p, gradients
+  into all four grids and the colour decoder (the paper's bundle-adjustment stage, the costliest);
+* tracking batch: 200 rays x 48 samples, scene frozen, loss L_g_var (coarse + fine) + 0.5 L_p,
+  gradient to the pose (translation + quaternion) only.
+
+The scene is the Replica room0 bound of the reference configs, with random frozen decoders (the
+cost does not depend on the weights). Each timing is the median of ``--repeats`` runs after two
+warm-up runs; the machine load (``os.getloadavg``) is printed beside it, since other processes
+share the cores. The last line is a JSON object with ``mapping_ms``, ``tracking_ms`` and
+``peak_mb`` (peak resident memory of the process; on CUDA the peak allocated device memory).
+
+Usage: ``python benchmarks/render.py [--repeats N] [--threads T] [--device cuda] [--no-malloc-tune] [--profile]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import resource
+import statistics
+import sys
+import time
+
+import torch
+
+from nicepipe.pipeline.camera import Camera, rays_from_pixels
+from nicepipe.pipeline.losses import color_l1, depth_l1, depth_var_weighted
+from nicepipe.pipeline.render import render_rays
+from nicepipe.pipeline.scene import SceneConfig, SceneModel
+
+ROOM0_BOUND = torch.tensor([[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]])  # reference configs, (3, 2) per axis
+CAMERA = Camera(1200, 680, 600.0, 600.0, 599.5, 339.5)  # Replica
+
+
+def tune_malloc() -> bool:
+    """Keep freed memory in the process (glibc): no mmap for large blocks, no trimming.
+
+    Every pass allocates tens of MB of activations; by default glibc maps each large block fresh
+    and returns it on free, so every pass pays page faults for all of it (measured: zero-filling
+    a 25 MB gradient table cost 130 ms with fresh pages vs 5 ms with reused ones).
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_max = -1, -4
+    return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+
+
+def _pose(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """c2w (4, 4) from a quaternion (qx, qy, qz, qw) (normalised here) and a translation; differentiable."""
+    x, y, z, w = q / q.norm()
+    R = torch.stack(
+        [
+            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
+            torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
+            torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], device=t.device)
+    return torch.cat([torch.cat([R, t[:, None]], dim=1), bottom], dim=0)
+
+
+def _pixels(n: int, g: torch.Generator, device: torch.device):
+    u = torch.randint(0, CAMERA.width, (n,), generator=g).to(device)
+    v = torch.randint(0, CAMERA.height, (n,), generator=g).to(device)
+    depth = (torch.rand(n, generator=g) * 3.0 + 0.5).to(device)
+    depth[::20] = 0.0  # a few pixels without depth, as in real frames
+    rgb = torch.rand(n, 3, generator=g).to(device)
+    return u, v, depth, rgb
+
+
+def build(device: torch.device):
+    g = torch.Generator().manual_seed(0)
+    scene = SceneModel(ROOM0_BOUND, SceneConfig(), generator=g).to(device)
+    q0 = torch.tensor([0.1, -0.2, 0.05, 0.97], device=device)
+    t0 = torch.tensor([2.0, 1.0, 0.0], device=device)
+
+    mu, mv, md, mrgb = _pixels(1000, g, device)
+    tu, tv, td, trgb = _pixels(200, g, device)
+
+    def mapping_step() -> None:
+        scene.requires_grad_(True)
+        scene.zero_grad(set_to_none=True)
+        rays = rays_from_pixels(CAMERA, _pose(q0, t0), mu, mv, md, mrgb)
+        out = render_rays(scene, rays, stage="color", with_coarse=True)
+        loss = depth_l1(out.depth_coarse, md) + depth_l1(out.depth, md) + 0.2 * color_l1(out.color, mrgb)
+        loss.backward()
+
+    def tracking_step() -> None:
+        scene.requires_grad_(False)
+        q = q0.clone().requires_grad_(True)
+        t = t0.clone().requires_grad_(True)
+        rays = rays_from_pixels(CAMERA, _pose(q, t), tu, tv, td, trgb)
+        out = render_rays(scene, rays, stage="color", with_coarse=True)
+        loss = (
+            depth_var_weighted(out.depth_coarse, out.var_coarse, td)
+            + depth_var_weighted(out.depth, out.var, td)
+            + 0.5 * color_l1(out.color, trgb)
+        )
+        loss.backward()
+        assert torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0
+
+    return scene, mapping_step, tracking_step
+
+
+def timed(step, repeats: int, device: torch.device) -> list[float]:
+    def sync() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    for _ in range(2):
+        step()
+    sync()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        step()
+        sync()
+        times.append((time.perf_counter() - t) * 1000.0)
+    return times
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--no-malloc-tune", action="store_true", help="leave glibc malloc at its defaults")
+    parser.add_argument("--profile", action="store_true", help="print a torch.profiler table of one mapping step")
+    args = parser.parse_args(argv)
+    tuned = False if args.no_malloc_tune else tune_malloc()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    scene, mapping_step, tracking_step = build(device)
+    print(
+        f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, malloc tuned {tuned}, "
+        f"grids {[scene.grids.grid(l).shape for l in ('coarse', 'middle', 'fine', 'color')]}",
+        file=sys.stderr,
+    )
+    results = {}
+    for name, step in (("mapping", mapping_step), ("tracking", tracking_step)):
+        load_before = os.getloadavg()[0]
+        times = timed(step, args.repeats, device)
+        results[f"{name}_ms"] = round(statistics.median(times), 1)
+        results[f"{name}_min_ms"] = round(min(times), 1)
+        print(f"{name}: median {statistics.median(times):.1f} ms, min {min(times):.1f} ms, "
+              f"runs {[round(t) for t in times]}, load {load_before:.2f}", file=sys.stderr)
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+            mapping_step()
+        print(prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=30), file=sys.stderr)
+    if device.type == "cuda":
+        results["peak_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
+    else:
+        results["peak_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    results.update(device=str(device), threads=torch.get_num_threads(), load=round(os.getloadavg()[0], 2), malloc_tuned=tuned)
+    print(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
