@@ -67,7 +67,7 @@ def scene(tmp_path):
     return tmp_path
 
 
-def noisy_copy(t: np.ndarray, c2w: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+def noisy_copy(c2w: np.ndarray, sigma: float, seed: int) -> np.ndarray:
     est = c2w.copy()
     est[:, :3, 3] += np.random.default_rng(seed).normal(scale=sigma, size=(len(c2w), 3))
     return est
@@ -77,7 +77,7 @@ def test_evaluate_trajectories_json_and_outputs(nicepipe, tmp_path):
     n = 50
     t = np.arange(n) / 30.0
     gt = np.stack([poses.look_at([np.cos(a), np.sin(a), 0.2 * a], [0, 0, 0]) for a in np.linspace(0, 2, n)])
-    est = noisy_copy(t, gt, 0.01, 0)
+    est = noisy_copy(gt, 0.01, 0)
     write_tum_trajectory(tmp_path / "gt.txt", t, gt)
     write_tum_trajectory(tmp_path / "est.txt", t[::2] + 0.003, est[::2])  # every other frame, 3 ms late
     out = tmp_path / "eval"
