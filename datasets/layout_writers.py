@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 
 from nicepipe.datasets.camera_file import write_camera_file  # noqa: E402
 from nicepipe.datasets.synthetic import SyntheticSequence, make_sequence  # noqa: E402
+from nicepipe.datasets.synthetic_render import distorted_directions  # noqa: E402
 from nicepipe.datasets.trajectory_files import write_open3d_log  # noqa: E402
 from nicepipe.errors import NicepipeError  # noqa: E402
 from nicepipe.o3d import open3d  # noqa: E402
@@ -103,6 +104,7 @@ class WrittenSequence:
     frames: list[int] = field(default_factory=list)
     timestamps: list[float] = field(default_factory=list)
     poses: list[np.ndarray] = field(default_factory=list)
+    distortion: tuple[float, ...] | None = None  # colour lens (TUM only)
 
 
 # -- file helpers ------------------------------------------------------------------------------
@@ -199,9 +201,11 @@ class _Job:
     bar: object
     invalid_poses: frozenset[int]
     written: WrittenSequence
+    colour_directions: np.ndarray | None = None  # distorted colour lens (TUM), else pinhole
 
-    def render(self, frame: int, t: float, camera: Camera | None = None, *, with_noise: bool = True, colour: bool = True):
-        return self.seq.render(camera or self.camera, t, frame=frame, with_noise=with_noise, colour=colour)
+    def render(self, frame: int, t: float, camera: Camera | None = None, *, with_noise: bool = True, colour: bool = True,
+               directions: np.ndarray | None = None):
+        return self.seq.render(camera or self.camera, t, frame=frame, with_noise=with_noise, colour=colour, directions=directions)
 
     def mask(self, stem: str, view) -> None:  # noqa: ANN001 - RenderedFrame
         if self.seq.moving is not None:
@@ -258,7 +262,9 @@ def _write_scannet(job: _Job) -> None:
 def _write_tum(job: _Job) -> None:
     """Depth at ``epoch + i/30`` (+-0.5 ms jitter), colour 10-20 ms later (a fixed offset per
     sequence, like the Kinect's unsynchronised streams), each rendered at its own instant;
-    ground truth at 100 Hz over the whole span, gap included (the motion capture keeps running)."""
+    ground truth at 100 Hz over the whole span, gap included (the motion capture keeps running).
+    With a distortion, colour goes through the distorted lens and depth stays pinhole, which is
+    what TUM's preprocessing assumes (it undistorts colour only)."""
     seq = job.seq
     rng = np.random.default_rng([seq.seed, 0x7E3])
     offset = float(rng.uniform(0.010, 0.020))
@@ -269,7 +275,7 @@ def _write_tum(job: _Job) -> None:
         td = round(TUM_EPOCH + float(seq.time(i)) + jit[0], 6)
         tr = round(td + offset + jit[1], 6)
         depth_view = job.render(i, td - TUM_EPOCH, colour=False)
-        rgb_view = job.render(i, tr - TUM_EPOCH, with_noise=False)
+        rgb_view = job.render(i, tr - TUM_EPOCH, with_noise=False, directions=job.colour_directions)
         write_rgb(job.folder / "rgb" / f"{tr:.6f}.png", rgb_view.rgb)
         write_depth_png(job.folder / "depth" / f"{td:.6f}.png", depth_view.depth, job.spec.depth_scale)
         job.mask(f"{td:.6f}", depth_view)
@@ -334,23 +340,30 @@ def write_layout(
     size: tuple[int, int] | None = None,
     overwrite: bool = False,
     invalid_poses: tuple[int, int] | None = None,
+    distortion: tuple[float, float, float, float, float] | None = None,
 ) -> WrittenSequence:
     """Render ``seq`` and write it at ``out`` in ``layout``'s on-disk format (atomically, as a folder).
 
     ``size`` (W, H) is the depth image size (ScanNet's colour is larger, as in the real data).
     ``invalid_poses`` (START, STOP): ScanNet only, frames whose pose file holds ``-inf``.
+    ``distortion`` (k1, k2, p1, p2, k3): TUM only, the colour lens's (e.g. fr1's), also written
+    to ``camera.json`` so that ingest undistorts the colour.
     """
     spec = _spec(layout)
     camera = layout_camera(layout, size)
     invalid = frozenset(range(*invalid_poses)) if invalid_poses else frozenset()
     if invalid and layout != "scannet":
         raise NicepipeError(f"invalid poses can only be written in the scannet layout, not {layout}")
+    dist = tuple(float(x) for x in distortion) if distortion is not None and any(distortion) else None
+    if dist is not None and (layout != "tum" or len(dist) != 5):
+        raise NicepipeError(f"a lens distortion (k1,k2,p1,p2,k3) can only be written in the tum layout, got {distortion} for {layout}")
     out = Path(out)
     with output_folder(out, overwrite) as tmp:
-        written = WrittenSequence(out, layout, camera, spec.depth_scale)
+        written = WrittenSequence(out, layout, camera, spec.depth_scale, distortion=dist)
         with progress(total=len(seq.frames), desc=f"synth {layout}", unit="frame") as bar:
-            WRITERS[layout](_Job(tmp, seq, camera, spec, bar, invalid, written))
-        write_camera_file(tmp / "camera.json", camera, spec.depth_scale)
+            directions = None if dist is None else distorted_directions(camera, dist)
+            WRITERS[layout](_Job(tmp, seq, camera, spec, bar, invalid, written, directions))
+        write_camera_file(tmp / "camera.json", camera, spec.depth_scale, dist or (0.0,) * 5)
         o3d = open3d()
         ok = o3d.io.write_triangle_mesh(str(tmp / "gt_mesh.ply"), seq.room.mesh(), write_ascii=False, compressed=False)
         if not ok:
@@ -371,6 +384,7 @@ def _manifest(written: WrittenSequence, seq: SyntheticSequence) -> dict:
         "dynamic": seq.moving is not None,
         "drop": list(seq.drop) if seq.drop else None,
         "camera": written.camera.as_dict(),
+        "distortion": None if written.distortion is None else list(written.distortion),
         "depth_scale": written.depth_scale,
         "room": {"size": list(room.size), "wall_height": room.wall_height, "parts": len(room.parts),
                  "bounds": room.bounds.tolist()},
@@ -391,9 +405,11 @@ def synthesize(
     dynamic: bool = False,
     drop: tuple[int, int] | None = None,
     invalid_poses: tuple[int, int] | None = None,
+    distortion: tuple[float, float, float, float, float] | None = None,
     overwrite: bool = False,
 ) -> tuple[WrittenSequence, SyntheticSequence]:
     """``nicepipe synth``: generate the room and sequence of ``seed`` and write it in ``layout``."""
     _spec(layout)
     seq = make_sequence(seed, n_frames, noise=noise, dynamic=dynamic, drop=drop)
-    return write_layout(layout, out, seq, size=size, overwrite=overwrite, invalid_poses=invalid_poses), seq
+    written = write_layout(layout, out, seq, size=size, overwrite=overwrite, invalid_poses=invalid_poses, distortion=distortion)
+    return written, seq

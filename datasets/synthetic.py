@@ -259,17 +259,20 @@ class SyntheticSequence:
         """c2w (N, 4, 4) at times (N,) seconds."""
         return self.path.poses(np.asarray(times, dtype=np.float64))
 
-    def render(self, camera: Camera, t: float, *, frame: int, with_noise: bool = True, colour: bool = True) -> RenderedFrame:
+    def render(
+        self, camera: Camera, t: float, *, frame: int, with_noise: bool = True, colour: bool = True, directions: np.ndarray | None = None
+    ) -> RenderedFrame:
         """The view at time ``t`` through ``camera``; noise (if enabled) drawn from (seed, frame).
 
-        ``colour=False`` leaves ``rgb`` black (faster, for depth-only frames).
+        ``colour=False`` leaves ``rgb`` black (faster, for depth-only frames); ``directions``
+        replaces the pinhole rays (see :func:`render_view`).
         """
         moving = []
         if self.moving is not None:
             pose = self.moving.pose(t)
             if pose is not None:
                 moving.append((self.moving.caster, pose))
-        view = render_view(self.room, camera, self.path.pose(t), moving, colour=colour)
+        view = render_view(self.room, camera, self.path.pose(t), moving, colour=colour, directions=directions)
         if with_noise and self.noise is not None:
             rng = np.random.default_rng([self.seed, int(frame), 0xD3])
             view.depth = self.noise.apply(view.depth, view.cos_incidence, rng)

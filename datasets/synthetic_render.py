@@ -115,6 +115,20 @@ def _pixel_directions(camera: Camera) -> np.ndarray:
     return d
 
 
+def distorted_directions(camera: Camera, distortion: tuple[float, ...]) -> np.ndarray:
+    """Camera-frame rays (H*W, 3), z = 1, of the pixels of a lens with OpenCV distortion
+    (k1, k2, p1, p2, k3): pixel (u, v) sees the undistorted direction that the distortion model
+    maps onto it, so an image rendered with these rays is what the distorted camera records and
+    ``cv2.undistort`` with the same K turns it back into the pinhole image."""
+    import cv2
+
+    u, v = camera.pixel_grid()
+    pts = np.stack([u, v], -1).reshape(-1, 1, 2).astype(np.float64)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)  # the default 5 iterations leave 0.05 px
+    xy = cv2.undistortPoints(pts, camera.K, np.asarray(distortion, dtype=np.float64), None, None, None, criteria).reshape(-1, 2)
+    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+
 def renderer_for(room: Room) -> RoomRenderer:
     """The room's renderer, built on first use and kept on the room."""
     r = room.__dict__.get("_renderer")
@@ -131,14 +145,20 @@ def render_view(
     moving: list[tuple[PartCaster, np.ndarray]] = (),
     *,
     colour: bool = True,
+    directions: np.ndarray | None = None,
 ) -> RenderedFrame:
     """Render the room (and ``moving`` parts, each a caster with its world pose) from ``c2w`` (4, 4, OpenCV axes).
 
     ``colour=False`` skips texturing and lighting (``rgb`` is then black): for depth-only views
     such as TUM's depth frames, which are taken at other instants than its colour frames.
+    ``directions`` (H*W, 3), camera frame with z = 1, row-major, replaces the pinhole rays
+    (e.g. :func:`distorted_directions` for a lens with distortion); depth stays camera z.
     """
     c2w = np.asarray(c2w, dtype=np.float64)
-    dirs = rowmul(_pixel_directions(camera), c2w[:3, :3].T)
+    d_cam = _pixel_directions(camera) if directions is None else directions
+    if d_cam.shape != (camera.height * camera.width, 3):
+        raise ValueError(f"directions must be ({camera.height * camera.width}, 3), got {d_cam.shape}")
+    dirs = rowmul(d_cam, c2w[:3, :3].T)
     origins = np.broadcast_to(c2w[:3, 3], dirs.shape).copy()
     t, part_idx = renderer_for(room).cast(origins, dirs)
     on_moving = np.zeros(len(t), dtype=bool)

@@ -24,6 +24,19 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
     return w, h
 
 
+def parse_distortion(text: str | None) -> tuple[float, float, float, float, float] | None:
+    """``k1,k2,p1,p2,k3`` -> a 5-tuple."""
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise NicepipeError(f"--distortion {text!r}: expected five numbers k1,k2,p1,p2,k3") from exc
+    if len(vals) != 5:
+        raise NicepipeError(f"--distortion {text!r}: expected five numbers k1,k2,p1,p2,k3, got {len(vals)}")
+    return vals  # type: ignore[return-value]
+
+
 @click.command()
 @click.option("--layout", type=click.Choice(LAYOUT_NAMES), required=True, help="On-disk layout to write.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Folder to create.")
@@ -34,17 +47,20 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 @click.option("--dynamic", is_flag=True, help="A moving object crosses the view (written to dynamic_mask/, not to gt_mesh.ply).")
 @click.option("--drop", "drop_text", default=None, metavar="START:STOP", help="Leave frames START..STOP-1 out.")
 @click.option("--invalid-poses", "invalid_text", default=None, metavar="START:STOP", help="ScanNet: write -inf poses for these frames.")
+@click.option("--distortion", "distortion_text", default=None, metavar="K1,K2,P1,P2,K3",
+              help="TUM: colour lens distortion (e.g. fr1's 0.2624,-0.9531,-0.0054,0.0026,1.1633).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
 @click.pass_obj
 def synth(obj, n_frames: int, size_text: str | None, seed: int, noise: bool, dynamic: bool, drop_text: str | None,  # noqa: ANN001
-          invalid_text: str | None, overwrite: bool, layout: str, out: Path) -> None:
+          invalid_text: str | None, distortion_text: str | None, overwrite: bool, layout: str, out: Path) -> None:
     """Generate a procedural room and a camera path through it, render it and write it in LAYOUT's format."""
     from nicepipe.datasets.layout_writers import synthesize
     from nicepipe.datasets.synthetic import parse_drop
 
     written, seq = synthesize(
         layout, out, n_frames=n_frames, size=parse_size(size_text), seed=seed, noise=noise, dynamic=dynamic,
-        drop=parse_drop(drop_text), invalid_poses=parse_drop(invalid_text), overwrite=overwrite,
+        drop=parse_drop(drop_text), invalid_poses=parse_drop(invalid_text), distortion=parse_distortion(distortion_text),
+        overwrite=overwrite,
     )
     c = written.camera
     lx, ly = seq.room.size

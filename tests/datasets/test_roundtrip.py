@@ -181,3 +181,24 @@ def test_same_arguments_give_bit_identical_folders(tmp_path: Path, layout: str):
     assert all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
     synthesize(layout, tmp_path / "c", n_frames=3, size=(48, 36), seed=5, noise=True, dynamic=True)
     assert (a / "gt_mesh.ply").read_bytes() != (tmp_path / "c" / "gt_mesh.ply").read_bytes()
+
+
+def test_tum_colour_through_a_distorted_lens_is_undistorted_by_ingest(tmp_path: Path):
+    """fr1's distortion on the colour only: after ingest the colour matches a pinhole render."""
+    import cv2
+
+    fr1 = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+    src, stored, written, seq = synth_and_ingest(tmp_path, "tum", n_frames=3, size=(320, 240), distortion=fr1)
+    assert json.loads((src / "camera.json").read_text())["distortion"] == list(fr1)
+    assert any(step.get("step") == "undistort" for step in stored.preprocess)
+    listed = [ln.split() for ln in (src / "rgb.txt").read_text().splitlines() if not ln.startswith("#")]
+    rgb_t, raw_names = np.array([float(t) for t, _ in listed]), [n for _, n in listed]
+    for i in range(3):
+        k = int(np.abs(rgb_t - stored.timestamps[i]).argmin())  # the colour frame ingest associated
+        pinhole = seq.render(stored.camera, rgb_t[k] - TUM_EPOCH, frame=i).rgb.astype(float)
+        raw = cv2.cvtColor(cv2.imread(str(src / raw_names[k])), cv2.COLOR_BGR2RGB)
+        naive = cv2.resize(raw, (512, 384), interpolation=cv2.INTER_LINEAR)[8:-8, 8:-8].astype(float)
+        got = stored.rgb(i).astype(float)
+        inner = (slice(20, -20), slice(20, -20))  # away from the border the undistortion leaves black
+        err, err_naive = np.abs(got - pinhole)[inner].mean(), np.abs(naive - pinhole)[inner].mean()
+        assert err < 1.5 and err_naive > 3 * err, (err, err_naive)  # measured: 0.45 and 2.8 grey levels
