@@ -206,3 +206,14 @@ def test_overwrite_replaces_and_frames_selection(workspace, tmp_path):
     ingest("tum", "x", workspace=workspace, src=src, overwrite=True)
     assert len(Sequence(p)) == 5
     assert sorted(x.name for x in p.parent.iterdir()) == ["x.h5"]
+
+
+def test_tum_without_groundtruth_has_no_poses(workspace, tmp_path):
+    src = tmp_path / "tum"
+    make_tum(src, n=3, camera=Camera(64, 48, 60.0, 60.0, 31.5, 23.5))
+    (src / "groundtruth.txt").unlink()
+    layout = READERS["tum"](src, settings("tum"))
+    assert not layout.has_pose and all(f.pose is None for f in layout.frames)
+    assert layout.steps[0]["with"] == ["rgb"]
+    seq = Sequence(ingest("tum", "nogt", workspace=workspace, src=src))
+    assert seq.poses is None and len(seq) == 3
