@@ -32,6 +32,9 @@ def atomic_path(final: Path) -> Iterator[Path]:
         raise NicepipeError(f"folder {final.parent} is not writable")
     fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp_name, 0o666 & ~umask)  # mkstemp makes 0600; outputs should be as readable as any file
     tmp = Path(tmp_name)
     try:
         yield tmp
