@@ -204,3 +204,16 @@ def test_render_image_matches_the_ray_render():
     assert not image.depth.requires_grad
     no_color = render_image(scene, CAMERA, torch.eye(4), stage="fine", sampling=SamplingConfig(n_stratified=16))
     assert no_color.color is None
+
+
+def test_forward_and_backward_are_bit_identical_across_runs():
+    u, v, depth, rgb = _batch(80)
+    results = []
+    for _ in range(2):
+        scene = _room_scene(3)
+        rays = rays_from_pixels(CAMERA, torch.eye(4), u, v, depth, rgb)
+        out = render_rays(scene, rays, stage="color", with_coarse=True, perturb=True, generator=torch.Generator().manual_seed(9))
+        (depth_l1(out.depth, depth) + depth_l1(out.depth_coarse, depth) + color_l1(out.color, rgb)).backward()
+        results.append([out.depth.detach(), out.color.detach()] + [p.grad for ps in scene.param_groups().values() for p in ps])
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
