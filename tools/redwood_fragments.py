@@ -212,6 +212,8 @@ def feature_initialisation(frames: _Frames, s: int, t: int) -> tuple[bool, np.nd
     n_in = 0 if inliers is None else len(inliers)
     if not found or n_in < settings.min_feature_inliers:
         return False, np.eye(4), n_in
+    idx = inliers.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], cam.K, None, rvec, tvec)
     T = np.eye(4)
     T[:3, :3] = cv2.Rodrigues(rvec)[0]
     T[:3, 3] = tvec.ravel()

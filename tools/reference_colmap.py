@@ -30,6 +30,7 @@ principal point is shifted by +0.5 going in and keypoints by -0.5 coming out.
 
 from __future__ import annotations
 
+import logging
 import shutil
 import tempfile
 from dataclasses import asdict, dataclass
@@ -69,6 +70,10 @@ class ColmapSettings:
     depth_max: float = 3.0
     trunc_voxels: float = 4.0
 
+    def __post_init__(self) -> None:
+        if self.matcher not in ("auto", "exhaustive", "sequential"):
+            raise NicepipeError(f"colmap: unknown matcher {self.matcher!r} (exhaustive, sequential or auto)")
+
 
 def _pycolmap():
     try:
@@ -91,6 +96,8 @@ def _write_images(seq: Sequence, folder: Path) -> list[str]:
 def _map(seq: Sequence, work: Path, settings: ColmapSettings, steps: StepLog):
     """Features, matches and incremental mapping in ``work``; returns the largest model."""
     pycolmap = _pycolmap()
+    if not logging.getLogger("nicepipe").isEnabledFor(logging.INFO) and not logging.getLogger().isEnabledFor(logging.INFO):
+        pycolmap.logging.minloglevel = 2  # COLMAP's own INFO lines only with nicepipe -v
     images = work / "images"
     images.mkdir()
     names = _write_images(seq, images)

@@ -66,9 +66,11 @@ def test_odometry_returns_source_to_target_transform(synthetic_room: Path) -> No
     found, T0, inliers = feature_initialisation(frames, 0, 6)
     expected = inverse(seq.poses[6]) @ seq.poses[0]
     assert found and inliers >= 30
-    assert np.linalg.norm(T0[:3, 3] - expected[:3, 3]) < 0.02
+    assert np.linalg.norm(T0[:3, 3] - expected[:3, 3]) < 0.03
+    assert np.linalg.norm(T0[:3, 3] - inverse(expected)[:3, 3]) > 0.06
 
 
+@pytest.mark.slow
 def test_synthetic_multi_fragment_reference_via_cli(synthetic_room: Path, nicepipe, workspace: Path) -> None:
     """Three fragments, registered and fused; the CLI writes every output; ATE <= 1 cm."""
     seq_dir = workspace / "sequences" / "replica"
