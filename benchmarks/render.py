@@ -17,16 +17,22 @@ Usage: ``python benchmarks/render.py [--repeats N] [--threads T] [--device cuda]
 
 from __future__ import annotations
 
-import argparse
-import ctypes
-import json
 import os
-import resource
-import statistics
-import sys
-import time
 
-import torch
+# Sleep, do not spin, while waiting at OpenMP barriers: on cores shared with other processes a
+# spinning thread starves its partner (measured here under load 6: 2 threads, mapping 3.2 s
+# spinning vs 1.4 s passive). Read once when torch loads libgomp, so it must precede the import.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
+import ctypes  # noqa: E402
+import json  # noqa: E402
+import resource  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import torch  # noqa: E402
 
 from nicepipe.pipeline.camera import Camera, rays_from_pixels
 from nicepipe.pipeline.losses import color_l1, depth_l1, depth_var_weighted
@@ -143,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     scene, mapping_step, tracking_step = build(device)
     print(
         f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, malloc tuned {tuned}, "
+        f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY')}, "
         f"grids {[scene.grids.grid(l).shape for l in ('coarse', 'middle', 'fine', 'color')]}",
         file=sys.stderr,
     )
@@ -164,7 +171,13 @@ def main(argv: list[str] | None = None) -> int:
         results["peak_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
     else:
         results["peak_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-    results.update(device=str(device), threads=torch.get_num_threads(), load=round(os.getloadavg()[0], 2), malloc_tuned=tuned)
+    results.update(
+        device=str(device),
+        threads=torch.get_num_threads(),
+        load=round(os.getloadavg()[0], 2),
+        malloc_tuned=tuned,
+        omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"),
+    )
     print(json.dumps(results))
     return 0
 
