@@ -9,8 +9,8 @@
 The scene is the Replica room0 bound of the reference configs, with random frozen decoders (the
 cost does not depend on the weights). Each timing is the median of ``--repeats`` runs after two
 warm-up runs; the machine load (``os.getloadavg``) is printed beside it, since other processes
-share the cores. The last line is a JSON object with ``mapping_ms``, ``tracking_ms`` and
-``peak_mb`` (peak resident memory of the process; on CUDA the peak allocated device memory).
+share the cores. The last line is a JSON object with ``mapping_ms``, ``tracking_ms`` (median
+wall time), ``*_min_ms``, ``*_cpu_ms`` (median process CPU time, all threads) and ``peak_mb`` (peak resident memory of the process; on CUDA the peak allocated device memory).
 
 Usage: ``python benchmarks/render.py [--repeats N] [--threads T] [--device cuda] [--no-malloc-tune] [--profile]``
 """
@@ -115,7 +115,10 @@ def build(device: torch.device):
     return scene, mapping_step, tracking_step
 
 
-def timed(step, repeats: int, device: torch.device) -> list[float]:
+def timed(step, repeats: int, device: torch.device) -> tuple[list[float], list[float]]:
+    """Wall-clock and process CPU milliseconds of ``repeats`` runs after two warm-up runs. The CPU
+    time (all threads together) is much less sensitive to other processes than the wall time."""
+
     def sync() -> None:
         if device.type == "cuda":
             torch.cuda.synchronize(device)
@@ -123,13 +126,14 @@ def timed(step, repeats: int, device: torch.device) -> list[float]:
     for _ in range(2):
         step()
     sync()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         step()
         sync()
-        times.append((time.perf_counter() - t) * 1000.0)
-    return times
+        wall.append((time.perf_counter() - t) * 1000.0)
+        cpu.append((time.process_time() - c) * 1000.0)
+    return wall, cpu
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,9 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for name, step in (("mapping", mapping_step), ("tracking", tracking_step)):
         load_before = os.getloadavg()[0]
-        times = timed(step, args.repeats, device)
+        times, cpu = timed(step, args.repeats, device)
         results[f"{name}_ms"] = round(statistics.median(times), 1)
         results[f"{name}_min_ms"] = round(min(times), 1)
+        results[f"{name}_cpu_ms"] = round(statistics.median(cpu), 1)
         print(f"{name}: median {statistics.median(times):.1f} ms, min {min(times):.1f} ms, "
               f"runs {[round(t) for t in times]}, load {load_before:.2f}", file=sys.stderr)
     if args.profile:

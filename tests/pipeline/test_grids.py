@@ -72,10 +72,10 @@ def test_gradcheck_features_and_points():
     pts = (grid.origin.double() + cells * grid.voxel_size).requires_grad_(True)
 
     def f(tab, p):
-        rows, w = grid.corners(p)
         from nicepipe.pipeline.grids import _WeightedRowSum
 
-        return _WeightedRowSum.apply(tab, rows, w)
+        corners = grid.corners(p)
+        return _WeightedRowSum.apply(tab, corners.weights, corners)
 
     assert torch.autograd.gradcheck(f, (table, pts), eps=1e-6, atol=1e-6)
 
