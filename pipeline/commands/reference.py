@@ -34,7 +34,7 @@ def _summary(folder, result) -> None:  # noqa: ANN001
 @click.pass_obj
 def redwood(obj, sequence: str | None, voxel: float, fragment_size: int, keyframe_interval: int, registration_voxel: float,
             depth_max: float, odometry_downscale: str) -> None:  # noqa: ANN001
-    """Redwood-style reconstruction (Choi et al. 2015) of SEQUENCE (default: the latest)."""
+    """Redwood-style RGB-D reconstruction of SEQUENCE (default: the latest), after Choi, Zhou and Koltun 2015."""
     from nicepipe.pipeline.workspace import find_sequence
     from nicepipe.tools.redwood_fragments import FragmentSettings
     from nicepipe.tools.redwood_registration import RegistrationSettings
