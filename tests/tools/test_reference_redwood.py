@@ -131,3 +131,28 @@ def test_icl_livingroom_matches_open3d(shared_data: Path, tmp_path: Path) -> Non
     distance = ate_cm(result.c2w, open3d_result)
     print(f"redwood icl_livingroom1_micro: {distance:.3f} cm from Open3D's trajectory in {result.log.elapsed:.0f} s")
     assert distance <= 3.0
+
+
+def test_reference_folder_is_replaced_whole_or_not_at_all(tmp_path: Path) -> None:
+    """write_reference (shared by both methods): a failed write keeps the old folder and leaves no partial."""
+    from nicepipe.o3d import open3d
+    from nicepipe.tools.references import ReferenceResult, StepLog, write_reference
+
+    mesh = open3d().geometry.TriangleMesh.create_box(0.1, 0.1, 0.1)
+    c2w = np.repeat(np.eye(4)[None], 3, axis=0)
+    c2w[:, 0, 3] = [0.0, 0.1, 0.2]
+
+    def result(**kw) -> ReferenceResult:
+        return ReferenceResult("redwood", np.arange(3), np.array([0.0, 0.5, 1.0]), c2w, mesh, StepLog("redwood"), **kw)
+
+    out = write_reference(tmp_path, "d", "s", result())
+    stamps, poses = read_tum_trajectory(out / "trajectory.txt")
+    np.testing.assert_allclose(poses[:, 0, 3], [0.0, 0.1, 0.2])
+    with pytest.raises(FileNotFoundError):
+        write_reference(tmp_path, "d", "s", result(attachments={"model": tmp_path / "missing"}))
+    assert (out / "trajectory.txt").is_file() and (out / "mesh.ply").is_file()
+    assert sorted(p.name for p in out.parent.iterdir()) == ["redwood"]
+    with pytest.raises(NicepipeError, match="non-finite"):
+        bad = c2w.copy()
+        bad[1, 0, 3] = np.nan
+        ReferenceResult("redwood", np.arange(3), np.zeros(3), bad, mesh, StepLog("redwood"))
