@@ -26,6 +26,8 @@ COMMANDS: dict[str, str] = {
     "info": "nicepipe.pipeline.commands.info:info",
     "evaluate": "nicepipe.pipeline.commands.evaluate:evaluate",
     "cull": "nicepipe.pipeline.commands.cull:cull",
+    "pretrain": "nicepipe.pipeline.commands.pretrain:pretrain",
+    "decoders": "nicepipe.pipeline.commands.decoders:decoders",
     "reference": "nicepipe.pipeline.commands.reference:reference",
 }
 

@@ -1,0 +1,292 @@
+"""``nicepipe decoders eval``: how good a geometric prior a set of occupancy decoders is.
+
+The fixed protocol (issue 3), seeded and the same for every weights folder:
+
+* Rooms: ``rooms`` procedural rooms whose seeds are never used in training
+  (:func:`~nicepipe.decoder_pretrain.data.held_out_room_seeds`).
+* Test points per room: half uniform in the room bounds, half within 5 cm of the surfaces (a
+  surface sample moved by a random vector of length uniform in [0, 5 cm]); exact labels.
+* Fitting: the decoders frozen, a fresh run-time grid (:class:`SceneGrids` over the room bound,
+  run-time voxel sizes and initialisation: coarse/mid N(0, 0.01²), fine zero) fitted to the room's
+  occupancy with Adam (lr 0.1 on the features only), 20k labelled points per iteration drawn from
+  a separate labelled pool (half uniform, half within 5 cm of the surfaces), BCE on sigma(10 logit).
+* Schedule: mid alone, IoU after 200 ("short") and 800 ("standard") iterations; then mid + fine
+  (residual) together for 800 more, IoU after 200 and 800 of them; coarse alone at its own voxel
+  size (enlarged bound, as at run time) after 200 and 800.
+* Baseline: the same with randomly initialised frozen decoders of the same architecture.
+* Zero-residual error: max |f²(p, [φ¹, 0])| over the room's uniform test points with mid
+  features taken from the fitted mid grid, from N(0, 0.01²) (its initialisation) and from
+  N(0, s²) with s the spread of the fitted grid's features.
+
+IoU is over points predicted occupied (occupancy > 0.5, i.e. logit > 0) vs. truly occupied,
+pooled over the rooms. Gradients flow exactly as in a scene (``FeatureGrid.corners`` + lookup and
+the decoders' own Fourier embedding); the corner weights and embeddings of the fixed labelled pool
+are computed once because neither the points nor the frozen decoders change.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nicepipe.decoder_pretrain.data import held_out_room_seeds
+from nicepipe.decoder_pretrain.train import occupancy_bce
+from nicepipe.datasets.synthetic_scene import Room, generate_room
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.decoders import OCCUPANCY_LEVELS, DecoderArchitecture, OccupancyDecoder, load_pretrained
+from nicepipe.pipeline.grids import FeatureGrid, SceneGrids
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """The settings of ``decoders eval`` (the defaults are the documented protocol)."""
+
+    rooms: int = 2
+    """Held-out rooms."""
+    test_points: int = 100_000
+    """Labelled test points per room (half uniform, half near-surface)."""
+    fit_pool: int = 200_000
+    """Labelled points per room that fitting draws its batches from."""
+    batch: int = 20_000
+    """Labelled points per fitting iteration."""
+    lr: float = 0.1
+    """Adam learning rate on the grid features."""
+    short_iters: int = 200
+    """The short budget."""
+    standard_iters: int = 800
+    """The standard budget (mid alone, then mid + fine for as many more; coarse alone)."""
+    near_radius: float = 0.05
+    """Near-surface points lie within this distance (m) of a surface."""
+    seed: int = 0
+    """Seeds the points, the batches, the grid initialisation and the random baseline decoders."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.short_iters <= self.standard_iters:
+            raise NicepipeError(f"decoders eval: need 0 < short_iters <= standard_iters, got {self.short_iters}, {self.standard_iters}")
+        if self.rooms <= 0 or self.batch <= 0 or self.test_points < 2 or self.fit_pool < self.batch:
+            raise NicepipeError(f"decoders eval: invalid protocol sizes {asdict(self)}")
+
+
+FAST_PROTOCOL = EvalProtocol(rooms=1, test_points=20_000, fit_pool=40_000, batch=5_000, short_iters=20, standard_iters=60)
+"""A tiny budget for tests (``--fast``): the same protocol, far fewer iterations and points."""
+
+
+@dataclass
+class LabelledPoints:
+    points: Tensor  # (N, 3) float32 world
+    occupied: Tensor  # (N,) bool
+    near: Tensor  # (N,) bool, within near_radius of a surface
+
+    def to(self, device: torch.device) -> "LabelledPoints":
+        return LabelledPoints(self.points.to(device), self.occupied.to(device), self.near.to(device))
+
+
+def labelled_points(room: Room, n: int, radius: float, rng: np.random.Generator) -> LabelledPoints:
+    """``n`` points, the first half uniform in the room bounds, the rest within ``radius`` of its surface."""
+    n_uni = n // 2
+    lo, hi = room.bounds
+    uniform = rng.uniform(lo, hi, size=(n_uni, 3))
+    surf, _ = room.sample_surface(n - n_uni, rng)
+    direction = rng.normal(size=surf.shape)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    near = surf + direction * rng.uniform(0.0, radius, size=(len(surf), 1))
+    pts = np.concatenate([uniform, near])
+    occ = room.occupancy(pts)
+    is_near = np.arange(n) >= n_uni
+    return LabelledPoints(torch.from_numpy(pts.astype(np.float32)), torch.from_numpy(occ), torch.from_numpy(is_near))
+
+
+def _iou(pred: Tensor, truth: Tensor) -> tuple[int, int]:
+    return int((pred & truth).sum()), int((pred | truth).sum())
+
+
+class _Counts:
+    """Intersections and unions pooled over rooms, keyed by (what, budget, subset)."""
+
+    def __init__(self) -> None:
+        self.c: dict[tuple[str, str, str], list[int]] = {}
+
+    def add(self, key: tuple[str, str, str], iu: tuple[int, int]) -> None:
+        acc = self.c.setdefault(key, [0, 0])
+        acc[0] += iu[0]
+        acc[1] += iu[1]
+
+    def iou(self, key: tuple[str, str, str]) -> float:
+        i, u = self.c.get(key, [0, 0])
+        return 1.0 if u == 0 else i / u
+
+
+class _Field:
+    """The frozen decoders over one room's fresh grids, with cached corners and embeddings of a
+    fixed point set (test or fitting pool)."""
+
+    def __init__(self, grids: SceneGrids, decoders: dict[str, OccupancyDecoder], points: Tensor) -> None:
+        self.grids, self.decoders = grids, decoders
+        with torch.no_grad():
+            self.corners = {lvl: grids.grid(lvl).corners(points) for lvl in OCCUPANCY_LEVELS}
+            self.embedded = {lvl: decoders[lvl].embedding(points) for lvl in ("middle", "fine")}
+
+    def logits(self, stage: str, idx: Tensor | None = None) -> Tensor:
+        """Logits of stage "coarse", "middle" or "fine" (mid + residual) at the cached points ``idx``."""
+        def feat(lvl: str) -> Tensor:
+            rows, w = self.corners[lvl]
+            return self.grids.grid(lvl).lookup(rows if idx is None else rows[idx], w if idx is None else w[idx])
+
+        def emb(lvl: str) -> Tensor:
+            e = self.embedded[lvl]
+            return e if idx is None else e[idx]
+
+        if stage == "coarse":
+            return self.decoders["coarse"](None, feat("coarse"))
+        mid = feat("middle")
+        logit = self.decoders["middle"](None, mid, emb("middle"))
+        if stage == "fine":
+            logit = logit + self.decoders["fine"](None, torch.cat([mid, feat("fine")], dim=1), emb("fine"))
+        return logit
+
+
+def _fit(fit: _Field, labels: Tensor, stage: str, params: list[Tensor], iters: int, short: int, batch: int, lr: float,
+         generator: torch.Generator, on_budget) -> None:  # noqa: ANN001
+    """Adam on ``params`` for ``iters`` steps of ``batch`` random pool points; ``on_budget(step)``
+    is called after ``short`` and after ``iters`` steps."""
+    opt = torch.optim.Adam(params, lr=lr)
+    n = labels.shape[0]
+    target = labels.to(torch.float32)
+    for step in range(1, iters + 1):
+        idx = torch.randint(0, n, (batch,), generator=generator).to(labels.device)
+        loss = occupancy_bce(fit.logits(stage, idx), target[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step in (short, iters):
+            on_budget(step)
+
+
+def room_points(room: Room, protocol: EvalProtocol, room_index: int) -> tuple[LabelledPoints, LabelledPoints]:
+    """(test points, fitting pool) of one room; the same for every decoder set."""
+    rng = np.random.default_rng([protocol.seed, room_index, 7])
+    test = labelled_points(room, protocol.test_points, protocol.near_radius, rng)
+    return test, labelled_points(room, protocol.fit_pool, protocol.near_radius, rng)
+
+
+def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], decoders: dict[str, OccupancyDecoder], what: str,
+                   protocol: EvalProtocol, counts: _Counts, room_index: int, bar, device: torch.device,  # noqa: ANN001
+                   stages: tuple[str, ...] = ("middle", "fine", "coarse")) -> dict[str, float]:
+    """Run the fits of one room with one decoder set; returns zero-residual figures."""
+    p = protocol
+    test, pool = (x.to(device) for x in points)
+    gen = torch.Generator().manual_seed(int(np.random.SeedSequence([p.seed, room_index, 11]).generate_state(1)[0]))
+    grids = SceneGrids(torch.from_numpy(room.bounds.astype(np.float32)), generator=gen).to(device)
+    grids.requires_grad_(False)
+    fit = _Field(grids, decoders, pool.points)
+    check = _Field(grids, decoders, test.points)
+    budgets = {p.short_iters: "short", p.standard_iters: "standard"}
+
+    def record(stage: str):  # noqa: ANN202
+        def cb(step: int) -> None:
+            with torch.no_grad():
+                pred = check.logits(stage) > 0
+            name = budgets[step]
+            counts.add((what, stage, name + "/uniform"), _iou(pred[~test.near], test.occupied[~test.near]))
+            counts.add((what, stage, name + "/near"), _iou(pred[test.near], test.occupied[test.near]))
+            bar.update(1)
+        return cb
+
+    plan = {"middle": [grids.middle.features], "fine": [grids.middle.features, grids.fine.features], "coarse": [grids.coarse.features]}
+    for stage, params in ((s, plan[s]) for s in stages):
+        for t in params:
+            t.requires_grad_(True)
+        _fit(fit, pool.occupied, stage, params, p.standard_iters, p.short_iters, p.batch, p.lr, gen, record(stage))
+        for t in params:
+            t.requires_grad_(False)
+
+    # zero-residual error of the fine decoder, mid features from the fitted grid and two random sets
+    with torch.no_grad():
+        uni = test.points[~test.near]
+        mid_fit = grids.middle.interpolate(uni)
+        spread = float(grids.middle.features.std())
+        mids = [mid_fit] + [(torch.randn(mid_fit.shape, generator=gen) * s).to(device) for s in (0.01, spread)]
+        worst = max(float(decoders["fine"](uni, torch.cat([m, torch.zeros_like(m)], dim=1)).abs().max()) for m in mids)
+    return {"zero_residual_max": worst, "middle_feature_std": spread}
+
+
+def random_decoders(seed: int, arch: DecoderArchitecture | None = None) -> dict[str, OccupancyDecoder]:
+    """Randomly initialised frozen decoders (the no-prior baseline), from ``seed``."""
+    gen = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, 0xBA5E]).generate_state(1)[0]))
+    out = {lvl: OccupancyDecoder(lvl, arch, gen) for lvl in OCCUPANCY_LEVELS}
+    for d in out.values():
+        d.requires_grad_(False).eval()
+    return out
+
+
+def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProtocol | None = None,
+                      device: torch.device | str = "cpu") -> dict[str, Any]:
+    """The ``decoders eval`` result: ``{"levels": {"coarse"|"middle"|"fine": {...}}, "zero_residual_max": ...,
+    "protocol": {...}, ...}`` ("fine" is the mid + fine fit)."""
+    from nicepipe.progress import progress
+
+    p = protocol or EvalProtocol()
+    device = torch.device(device)
+    pretrained = {k: d.to(device) for k, d in load_pretrained(weights_dir).items()}
+    baseline = {k: d.to(device) for k, d in random_decoders(p.seed, pretrained["middle"].arch).items()}
+    rooms = [generate_room(s) for s in held_out_room_seeds(p.rooms)]
+    counts = _Counts()
+    zero: list[dict[str, float]] = []
+    bar = progress(total=len(rooms) * 2 * 3 * 2, desc="decoders eval", unit="fit")
+    for i, room in enumerate(rooms):
+        points = room_points(room, p, i)
+        zero.append(_evaluate_room(room, points, pretrained, "pretrained", p, counts, i, bar, device))
+        _evaluate_room(room, points, baseline, "random", p, counts, i, bar, device)
+    bar.close()
+    levels: dict[str, dict[str, float]] = {}
+    for stage in ("coarse", "middle", "fine"):
+        entry = {}
+        for what, suffix in (("pretrained", ""), ("random", "_random")):
+            entry["iou" + suffix] = counts.iou((what, stage, "standard/uniform"))
+            entry["iou_near" + suffix] = counts.iou((what, stage, "standard/near"))
+            entry["iou_short" + suffix] = counts.iou((what, stage, "short/uniform"))
+            entry["iou_short_near" + suffix] = counts.iou((what, stage, "short/near"))
+        levels[stage] = entry
+    folder = Path(weights_dir) if weights_dir is not None else None
+    return {
+        "levels": levels,
+        "zero_residual_max": max(z["zero_residual_max"] for z in zero),
+        "weights": str(folder) if folder is not None else "shipped",
+        "rooms": held_out_room_seeds(p.rooms),
+        "protocol": asdict(p),
+        "targets": check_targets(levels, max(z["zero_residual_max"] for z in zero)),
+    }
+
+
+def check_targets(levels: dict[str, dict[str, float]], zero_residual: float) -> dict[str, bool]:
+    """The issue's targets, each as pass / fail."""
+    m, f, c = levels["middle"], levels["fine"], levels["coarse"]
+    return {
+        "middle_iou>=0.95": m["iou"] >= 0.95,
+        "middle_iou_near>=0.88": m["iou_near"] >= 0.88,
+        "middle_iou_short>=random+0.10": m["iou_short"] >= m["iou_short_random"] + 0.10,
+        "middle_iou_near>=random+0.06": m["iou_near"] >= m["iou_near_random"] + 0.06,
+        "fine_iou>=0.95": f["iou"] >= 0.95,
+        "fine_iou_near>=0.90": f["iou_near"] >= 0.90,
+        "coarse_iou_short>random": c["iou_short"] > c["iou_short_random"],
+        "zero_residual<1e-3": zero_residual < 1e-3 and math.isfinite(zero_residual),
+    }
+
+
+def format_report(result: dict[str, Any]) -> str:
+    """A human-readable table of :func:`evaluate_decoders`' result."""
+    lines = [f"decoders: {result['weights']}  rooms {result['rooms']}  "
+             f"(short {result['protocol']['short_iters']}, standard {result['protocol']['standard_iters']} iterations)",
+             f"{'level':8s} {'iou':>7s} {'random':>7s} {'near':>7s} {'random':>7s} {'short':>7s} {'random':>7s}"]
+    for lvl, e in result["levels"].items():
+        lines.append(f"{lvl:8s} {e['iou']:7.4f} {e['iou_random']:7.4f} {e['iou_near']:7.4f} {e['iou_near_random']:7.4f} "
+                     f"{e['iou_short']:7.4f} {e['iou_short_random']:7.4f}")
+    lines.append(f"zero-residual max |f2(p, [phi1, 0])| = {result['zero_residual_max']:.3g}")
+    lines += [f"  {'ok  ' if ok else 'FAIL'} {name}" for name, ok in result["targets"].items()]
+    return "\n".join(lines)

@@ -1,0 +1,74 @@
+"""The JSON record written beside the pretrained weights: how they were made and how good they were.
+
+``<out>/pretrain.json`` holds the command line, the seed, the code version (``git rev-parse HEAD``
+of the checkout, when there is one), the data settings, and per level the settings, the
+iterations actually run and the final metrics. Each finished level merges its entry into the
+existing record, so ``--level middle`` after ``--level all`` updates only the middle entry.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from nicepipe.atomic import write_text_atomic
+from nicepipe.errors import NicepipeError
+
+RECORD_NAME = "pretrain.json"
+
+
+def code_version(start: Path | None = None) -> str | None:
+    """``git rev-parse HEAD`` of the checkout holding this code (None outside a git checkout),
+    with ``-dirty`` appended when tracked files of the package differ from HEAD."""
+    here = start or Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "decoder_pretrain", "pipeline/decoders.py", "pipeline/grids.py"],
+                               cwd=here.parent, capture_output=True, text=True, timeout=10)
+        return head.stdout.strip() + ("-dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def repository_root(start: Path | None = None) -> Path | None:
+    """The checkout the package runs from (the folder holding ``pyproject.toml`` and ``decoders/``), or None."""
+    here = (start or Path(__file__).resolve().parent).parent
+    if (here / "pyproject.toml").is_file() and (here / "decoders").is_dir() and (here / "decoder_pretrain").is_dir():
+        return here
+    return None
+
+
+def command_line() -> str:
+    """The command as typed (best effort: the interpreter's argv)."""
+    args = list(sys.argv)
+    if args and args[0].endswith("nicepipe"):
+        args[0] = "nicepipe"
+    return " ".join(args)
+
+
+def read_record(out_dir: Path) -> dict[str, Any]:
+    path = Path(out_dir) / RECORD_NAME
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise NicepipeError(f"pretrain record {path} is not readable JSON ({exc})") from None
+    return data if isinstance(data, dict) else {}
+
+
+def update_record(out_dir: Path, level: str, entry: dict[str, Any], common: dict[str, Any]) -> Path:
+    """Merge ``entry`` as ``levels[level]`` and ``common`` at the top into ``<out_dir>/pretrain.json``."""
+    record = read_record(out_dir)
+    record.update(common)
+    levels = record.setdefault("levels", {})
+    levels[level] = entry
+    record["levels"] = {k: levels[k] for k in ("coarse", "middle", "fine") if k in levels}
+    path = Path(out_dir) / RECORD_NAME
+    write_text_atomic(path, json.dumps(record, indent=2, sort_keys=False) + "\n")
+    return path

@@ -1,0 +1,515 @@
+"""The decoder pretraining loop (paper, supplementary "Pretraining the decoders").
+
+Each level is trained as a ConvONet: encoder (point cloud -> feature grid) + the *runtime*
+:class:`~nicepipe.pipeline.decoders.OccupancyDecoder`, with binary cross-entropy on the occupancy
+sigma(10 * logit) of labelled query points. Three things make the result usable at run time:
+
+* **Metric voxel size per level.** The encoder's grid for level L has exactly that level's run-time
+  voxel size (coarse 2 m, mid 0.32 m, fine 0.16 m) and the decoder gets world points in metres,
+  so it learns features and points at the scale it will see in a scene.
+* **The runtime lookup.** Features reach the decoder through ``FeatureGrid.corners`` +
+  ``embedding_bag`` (vertex-aligned grid, border clamp), the same interpolation a scene uses.
+* **Fine = residual.** The fine decoder takes [mid feature, fine feature] and its output is added
+  to the logit of the *frozen* trained mid encoder + decoder. The zero-residual regulariser
+  penalises |f²(p, [φ¹, 0])| on random points and mid features, so that a fine grid initialised
+  to zero at run time changes nothing until mapping writes into it (paper Sec. 3.1).
+
+Training is deterministic for a seed: each iteration's batch comes from a generator seeded with
+(seed, level, iteration), parameters are initialised from seeded generators, and a checkpoint
+holds the model and optimiser state, so a resumed run equals an uninterrupted one bit for bit on
+the CPU.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from nicepipe.atomic import atomic_path
+from nicepipe.decoder_pretrain.data import (
+    CropBatch,
+    CropSpec,
+    DataConfig,
+    RoomPool,
+    held_out_room_seeds,
+    sample_batch,
+    training_room_seeds,
+)
+from nicepipe.decoder_pretrain.encoder import EncoderConfig, PointCloudEncoder, grid_table
+from nicepipe.decoder_pretrain.record import code_version, command_line, update_record
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.decoders import (
+    OCCUPANCY_LEVELS,
+    OCCUPANCY_SCALE,
+    DecoderArchitecture,
+    OccupancyDecoder,
+    load_decoder,
+    save_decoder,
+)
+from nicepipe.pipeline.grids import FeatureGrid
+
+CHECKPOINT_FORMAT = "nicepipe.pretrain.checkpoint"
+LEVEL_INDEX = {lvl: i for i, lvl in enumerate(OCCUPANCY_LEVELS)}
+
+
+@dataclass(frozen=True)
+class LevelSettings:
+    """How one level is trained."""
+
+    voxel_size: float
+    """Metric voxel size of the level's grid (m): the run-time one."""
+    vertices: tuple[int, int, int]
+    """Vertex counts of a crop's grid; the crop spans (vertices - 1) * voxel_size."""
+    unet_depth: int
+    """U-Net downsamplings for this level's grids."""
+    iterations: int
+    """Optimiser steps."""
+    batch: int = 4
+    """Crops per step."""
+    cloud_points: int = 2048
+    """Input surface points per crop."""
+    query_points: int = 2048
+    """Labelled query points per crop."""
+    lr: float = 2e-3
+    """Adam learning rate (cosine decay to 5% after a short warm-up)."""
+    reg_weight: float = 0.0
+    """Weight of the zero-residual regulariser (fine level, ``residual="regularised"`` only)."""
+    residual: str = "exact"
+    """Fine level only. ``"exact"``: the fine decoder's weights are projected after every step onto
+    the subspace where f²(p, [φ¹, 0]) = 0 exactly for every p and φ¹ (no biases, no weights from the
+    point embedding or from φ¹: a bias-free ReLU network of φ² alone, f²(p, [φ¹, 0]) = f(0) = 0).
+    ``"regularised"``: all weights free, the zero-residual regulariser (``reg_weight``) penalises
+    |f²(p, [φ¹, 0])| on random points and mid features (paper, supplementary)."""
+    reg_points: int = 4096
+    """Random points per crop for the zero-residual regulariser."""
+
+    @property
+    def extent(self) -> tuple[float, float, float]:
+        return tuple((n - 1) * self.voxel_size for n in self.vertices)  # type: ignore[return-value]
+
+
+def default_levels() -> dict[str, LevelSettings]:
+    """The shipped settings: about 25-30 minutes for all three levels on 2 idle CPU cores."""
+    return {
+        "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=500, batch=8),
+        "middle": LevelSettings(0.32, (16, 16, 12), 2, iterations=1500, batch=4),
+        # 2.56 m x 2.56 m x 3.2 m: exactly 8 x 8 x 10 mid voxels, so the mid grid of a crop aligns
+        "fine": LevelSettings(0.16, (17, 17, 21), 2, iterations=1500, batch=4, reg_weight=10.0),
+    }
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a pretraining run depends on (recorded beside the weights)."""
+
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    levels: dict[str, LevelSettings] = field(default_factory=default_levels)
+    validation_rooms: int = 2
+    """Held-out rooms for the IoU shown while training."""
+    validation_crops: int = 8
+    eval_every: int = 100
+    """Held-out IoU every this many steps (and at the end)."""
+    checkpoint_every: int = 250
+    """Checkpoint every this many steps (and at the end)."""
+
+    def with_iterations(self, iterations: int) -> "TrainConfig":
+        if iterations <= 0:
+            raise NicepipeError(f"--iters must be positive, got {iterations}")
+        return replace(self, levels={k: replace(v, iterations=iterations) for k, v in self.levels.items()})
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["levels"] = {k: asdict(v) for k, v in self.levels.items()}
+        return d
+
+
+@dataclass
+class LevelResult:
+    level: str
+    iterations: int
+    loss: float
+    """Mean training loss over the last 10% of steps (BCE + regulariser)."""
+    val_iou: float
+    """IoU of the occupied query points of the held-out crops."""
+    seconds: float
+    history: list[dict[str, float]]
+    weights: Path | None = None
+
+
+# ---------------------------------------------------------------------------- pieces
+def crop_geometry(settings: LevelSettings, voxel_size: float | None = None, extent: tuple[float, ...] | None = None) -> FeatureGrid:
+    """A zero :class:`FeatureGrid` whose vertex 0 is at the origin: only its geometry is used
+    (``corners``), so crops interpolate with exactly the runtime's lookup."""
+    ext = torch.tensor(extent if extent is not None else settings.extent, dtype=torch.float32)
+    return FeatureGrid(torch.stack([torch.zeros(3), ext]), voxel_size or settings.voxel_size, channels=1, init="zero")
+
+
+def interpolate_crops(geometry: FeatureGrid, grids: Tensor, local_points: Tensor) -> Tensor:
+    """Features (B*M, C) of crop grids ``grids`` (B, C, nx, ny, nz) at ``local_points`` (B, M, 3)
+    (metres from each crop's vertex 0), trilinear with border clamp as at run time."""
+    b, m, _ = local_points.shape
+    if tuple(grids.shape[2:]) != geometry.shape:
+        raise ValueError(f"crop grids {tuple(grids.shape)} do not match the geometry {geometry.shape}")
+    rows, w = geometry.corners(local_points.reshape(-1, 3))
+    rows = rows + (torch.arange(b, device=rows.device).repeat_interleave(m) * geometry.num_vertices)[:, None]
+    return F.embedding_bag(rows, grid_table(grids), per_sample_weights=w, mode="sum")
+
+
+def _seeded(seed: int, *keys: int) -> int:
+    return int(np.random.SeedSequence([seed, *keys]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1))
+
+
+def build_models(level: str, config: TrainConfig) -> tuple[PointCloudEncoder, OccupancyDecoder]:
+    """Encoder + decoder of ``level``, initialised from the run seed only."""
+    key = _seeded(config.seed, LEVEL_INDEX[level], 1)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(key)
+        encoder = PointCloudEncoder(config.encoder)
+    decoder = OccupancyDecoder(level, DecoderArchitecture(feature_dim=config.encoder.out_features), torch.Generator().manual_seed(key + 1))
+    return encoder, decoder
+
+
+def _lr_factor(it: int, total: int) -> float:
+    warm = max(1, min(50, total // 10))
+    if it < warm:
+        return (it + 1) / warm
+    t = (it - warm) / max(1, total - warm)
+    return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def occupancy_bce(logit: Tensor, labels: Tensor) -> Tensor:
+    """BCE of occupancy sigma(10 * logit) against {0, 1} labels (run-time scaling)."""
+    return F.binary_cross_entropy_with_logits(OCCUPANCY_SCALE * logit, labels)
+
+
+def iou(pred: Tensor, truth: Tensor) -> float:
+    """Intersection over union of two boolean occupancy sets (1.0 when both are empty)."""
+    inter = (pred & truth).sum().item()
+    union = (pred | truth).sum().item()
+    return 1.0 if union == 0 else inter / union
+
+
+@dataclass
+class FrozenMiddle:
+    """The trained mid encoder + decoder, frozen, that the fine level builds its residual on."""
+
+    encoder: PointCloudEncoder
+    decoder: OccupancyDecoder
+    settings: LevelSettings
+
+
+class LevelModel:
+    """Forward pass of one level on a :class:`CropBatch`: logits (B*M,) and the encoder grids."""
+
+    def __init__(self, level: str, settings: LevelSettings, encoder: PointCloudEncoder, decoder: OccupancyDecoder,
+                 middle: FrozenMiddle | None, device: torch.device | str = "cpu") -> None:
+        if level == "fine" and middle is None:
+            raise ValueError("the fine level needs the frozen middle encoder and decoder")
+        self.level, self.settings, self.encoder, self.decoder, self.middle = level, settings, encoder, decoder, middle
+        self.device = torch.device(device)
+        self.geometry = crop_geometry(settings).to(self.device)
+        if middle is not None:
+            self.mid_geometry = crop_geometry(settings, middle.settings.voxel_size).to(self.device)
+
+    def _grids(self, batch: CropBatch) -> Tensor:
+        s = self.settings
+        return self.encoder(batch.cloud, batch.normals, batch.origin, s.voxel_size, self.geometry.shape, s.unet_depth)
+
+    def _mid_grids(self, batch: CropBatch) -> Tensor:
+        m = self.middle
+        with torch.no_grad():
+            return m.encoder(batch.cloud, batch.normals, batch.origin, m.settings.voxel_size, self.mid_geometry.shape, m.settings.unet_depth)
+
+    def logits(self, batch: CropBatch) -> tuple[Tensor, Tensor | None]:
+        """(logits (B*M,), mid grids or None)."""
+        local = batch.queries - batch.origin[:, None, :]
+        feats = interpolate_crops(self.geometry, self._grids(batch), local)
+        points = batch.queries.reshape(-1, 3)
+        if self.level == "coarse":
+            return self.decoder(None, feats), None
+        if self.level == "middle":
+            return self.decoder(points, feats), None
+        mid_grids = self._mid_grids(batch)
+        mid_feats = interpolate_crops(self.mid_geometry, mid_grids, local)
+        with torch.no_grad():
+            base = self.middle.decoder(points, mid_feats)
+        return base + self.decoder(points, torch.cat([mid_feats, feats], dim=1)), mid_grids
+
+    def zero_residual(self, batch: CropBatch, mid_grids: Tensor, generator: torch.Generator) -> Tensor:
+        """|f²(p, [φ¹, 0])| (B*R,) on random points of the crops with mid features that are half the
+        frozen encoder's at those points and half random N(0, σ²), σ log-uniform in [0.003, 3]."""
+        b = batch.cloud.shape[0]
+        r = self.settings.reg_points
+        ext = torch.tensor(self.settings.extent, dtype=torch.float32)
+        local = (torch.rand(b, r, 3, generator=generator) * ext).to(self.device)
+        mid = interpolate_crops(self.mid_geometry, mid_grids, local)  # (B*R, C)
+        half = mid.shape[0] // 2
+        sigma = torch.exp(torch.empty(mid.shape[0] - half, 1).uniform_(math.log(0.003), math.log(3.0), generator=generator))
+        noise = (torch.randn(mid.shape[0] - half, mid.shape[1], generator=generator) * sigma).to(self.device)
+        mid = torch.cat([mid[:half], noise])
+        points = (local + batch.origin[:, None, :]).reshape(-1, 3)
+        return self.decoder(points, torch.cat([mid, torch.zeros_like(mid)], dim=1)).abs()
+
+
+@torch.no_grad()
+def project_exact_residual(decoder: OccupancyDecoder) -> None:
+    """Zero every fine-decoder weight through which the point or the mid feature could reach the
+    output, and every bias: what is left is a bias-free ReLU network of the fine feature, so a zero
+    fine feature gives a residual of exactly 0 whatever the point and mid feature (the property the
+    zero-residual regulariser of the paper asks for, here by construction)."""
+    if decoder.level != "fine":
+        raise ValueError(f"exact residual projection applies to the fine decoder, not {decoder.level!r}")
+    net = decoder.net
+    c_mid = decoder.arch.feature_dim
+    n_embed = decoder.arch.fourier_features
+    net.layers[0].weight.zero_()  # the first block sees only the point embedding
+    for layer in net.layers:
+        layer.bias.zero_()
+    net.layers[net.skip + 1].weight[:, :n_embed].zero_()  # the embedding re-injected at the skip
+    for layer in net.feature_layers:
+        layer.weight[:, :c_mid].zero_()  # the mid feature
+        layer.bias.zero_()
+    net.output.bias.zero_()
+
+
+def _validation_iou(model: LevelModel, val: CropBatch) -> float:
+    with torch.no_grad():
+        logit, _ = model.logits(val)
+    return iou(logit > 0, val.labels.reshape(-1) > 0.5)
+
+
+def _checkpoint_payload(level: str, it: int, config: TrainConfig, encoder, decoder, optimizer, history) -> dict[str, Any]:  # noqa: ANN001
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "level": level,
+        "iteration": it,
+        "config": _level_key(config, level),
+        "encoder": encoder.state_dict(),
+        "decoder": decoder.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "history": history,
+    }
+
+
+def _level_key(config: TrainConfig, level: str) -> dict[str, Any]:
+    """What a level's result depends on (a checkpoint made with anything else is refused)."""
+    d = config.as_dict()
+    key = {"seed": d["seed"], "data": d["data"], "encoder": d["encoder"], level: d["levels"][level]}
+    if level == "fine":
+        key["middle"] = d["levels"]["middle"]
+    return key
+
+
+def checkpoint_path(checkpoint_dir: Path, level: str) -> Path:
+    return Path(checkpoint_dir) / f"{level}.ckpt"
+
+
+def _save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def _load_checkpoint(path: Path, level: str, config: TrainConfig) -> dict[str, Any]:
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a broken file
+        raise NicepipeError(f"pretrain checkpoint {path} is not readable ({type(exc).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT or payload.get("level") != level:
+        raise NicepipeError(f"{path} is not a pretraining checkpoint of the {level!r} level")
+    saved, now = payload.get("config", {}), _level_key(config, level)
+    if saved != now:
+        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        raise NicepipeError(f"pretrain checkpoint {path} was made with other settings ({', '.join(diff)} differ); "
+                            "delete it or run without --resume")
+    return payload
+
+
+def load_frozen_middle(checkpoint_dir: Path, out_dir: Path, config: TrainConfig, device: torch.device | str = "cpu") -> FrozenMiddle:
+    """The finished middle level (encoder from its checkpoint, decoder = ``<out>/middle.pt``)."""
+    path = checkpoint_path(checkpoint_dir, "middle")
+    if not path.is_file():
+        raise NicepipeError(f"the fine level needs the trained middle level: {path} not found (run `nicepipe pretrain --level middle` first)")
+    payload = _load_checkpoint(path, "middle", config)
+    settings = config.levels["middle"]
+    if payload["iteration"] != settings.iterations:
+        raise NicepipeError(f"middle checkpoint {path} stopped at step {payload['iteration']} of {settings.iterations}; finish it with --level middle --resume")
+    encoder, _ = build_models("middle", config)
+    encoder.load_state_dict(payload["encoder"])
+    decoder = load_decoder(Path(out_dir) / "middle.pt", "middle", DecoderArchitecture(feature_dim=config.encoder.out_features))
+    for key, value in payload["decoder"].items():
+        if not torch.equal(value, decoder.state_dict()[key]):
+            raise NicepipeError(f"{Path(out_dir) / 'middle.pt'} is not the decoder of checkpoint {path}; retrain the middle level")
+    encoder.requires_grad_(False).eval().to(device)
+    decoder.requires_grad_(False).eval().to(device)
+    return FrozenMiddle(encoder, decoder, settings)
+
+
+# ---------------------------------------------------------------------------- the loop
+def train_level(
+    level: str,
+    config: TrainConfig,
+    pool: RoomPool,
+    validation: CropBatch,
+    out_dir: Path,
+    checkpoint_dir: Path,
+    *,
+    resume: bool = False,
+    middle: FrozenMiddle | None = None,
+    record_common: dict[str, Any] | None = None,
+    device: torch.device | str = "cpu",
+    stop_after: int | None = None,
+) -> LevelResult | None:
+    """Train ``level``, write ``<out_dir>/<level>.pt`` and its record entry, return the result.
+
+    ``stop_after``: leave after that many steps with a checkpoint and no weights (returns None),
+    as an interrupted run would (an interrupted run resumes from its last periodic checkpoint).
+    """
+    from nicepipe.progress import progress
+
+    if level not in OCCUPANCY_LEVELS:
+        raise NicepipeError(f"unknown pretrain level {level!r}; expected one of {OCCUPANCY_LEVELS}")
+    settings = config.levels[level]
+    encoder, decoder = build_models(level, config)
+    encoder.to(device)
+    decoder.to(device)
+    model = LevelModel(level, settings, encoder, decoder, middle, device)
+    validation = validation.to(device)
+    exact = level == "fine" and settings.residual == "exact"
+    if level == "fine" and settings.residual not in ("exact", "regularised"):
+        raise NicepipeError(f"fine residual must be 'exact' or 'regularised', got {settings.residual!r}")
+    if exact:
+        project_exact_residual(decoder)
+    params = list(encoder.parameters()) + list(decoder.parameters())
+    optimizer = torch.optim.Adam(params, lr=settings.lr)
+    spec = CropSpec(settings.extent, settings.cloud_points, settings.query_points)
+    ckpt = checkpoint_path(checkpoint_dir, level)
+    start, history = 0, []
+    if resume and ckpt.is_file():
+        payload = _load_checkpoint(ckpt, level, config)
+        encoder.load_state_dict(payload["encoder"])
+        decoder.load_state_dict(payload["decoder"])
+        optimizer.load_state_dict(payload["optimizer"])
+        start, history = int(payload["iteration"]), list(payload["history"])
+
+    t0 = time.perf_counter()
+    losses: list[float] = [h["loss"] for h in history if "loss" in h]
+    val_iou = next((h["val_iou"] for h in reversed(history) if "val_iou" in h), float("nan"))
+    bar = progress(range(start, settings.iterations), total=settings.iterations - start, desc=f"pretrain {level}", unit="step")
+    encoder.train()
+    decoder.train()
+    for it in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = settings.lr * _lr_factor(it, settings.iterations)
+        rng = np.random.default_rng([config.seed, LEVEL_INDEX[level], it])
+        batch = sample_batch(pool, spec, config.data, settings.batch, rng).to(device)
+        logit, mid_grids = model.logits(batch)
+        loss = occupancy_bce(logit, batch.labels.reshape(-1))
+        entry: dict[str, float] = {"step": it + 1, "bce": float(loss.detach())}
+        if level == "fine" and not exact and settings.reg_weight > 0:
+            gen = torch.Generator().manual_seed(_seeded(config.seed, LEVEL_INDEX[level], 2, it))
+            residual = model.zero_residual(batch, mid_grids, gen)
+            reg = residual.mean() + residual.pow(2).mean()
+            loss = loss + settings.reg_weight * reg
+            entry["zero_residual_max"] = float(residual.detach().max())
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if exact:
+            project_exact_residual(decoder)
+        entry["loss"] = float(loss.detach())
+        losses.append(entry["loss"])
+        done = it + 1
+        if done % config.eval_every == 0 or done == settings.iterations:
+            encoder.eval()
+            val_iou = _validation_iou(model, validation)
+            encoder.train()
+            entry["val_iou"] = val_iou
+        history.append(entry)
+        bar.set_postfix(loss=f"{entry['loss']:.4f}", iou=f"{val_iou:.3f}")
+        stopping = stop_after is not None and done >= stop_after
+        if done % config.checkpoint_every == 0 or done == settings.iterations or stopping:
+            _save_checkpoint(ckpt, _checkpoint_payload(level, done, config, encoder, decoder, optimizer, history))
+        if stopping:
+            bar.close()
+            return None
+    bar.close()
+    seconds = time.perf_counter() - t0
+
+    tail = losses[-max(1, len(losses) // 10):]
+    result = LevelResult(level, settings.iterations, float(np.mean(tail)) if tail else float("nan"), float(val_iou), seconds, history)
+    decoder.eval()
+    metrics = {"loss": result.loss, "val_iou": result.val_iou}
+    if level == "fine":
+        with torch.no_grad():
+            _, mid_grids = model.logits(validation)
+            gen = torch.Generator().manual_seed(_seeded(config.seed, LEVEL_INDEX[level], 3))
+            metrics["zero_residual_max"] = float(model.zero_residual(validation, mid_grids, gen).max())
+    metadata = {
+        "level": level,
+        "seed": config.seed,
+        "iterations": settings.iterations,
+        "settings": asdict(settings),
+        "metrics": metrics,
+        "code_version": code_version(),
+    }
+    result.weights = save_decoder(Path(out_dir) / f"{level}.pt", decoder, metadata)
+    common = dict(record_common or {})
+    update_record(Path(out_dir), level, {**metadata, "train_seconds_this_session": round(seconds, 1)}, common)
+    return result
+
+
+def validation_batch(level: str, config: TrainConfig, rooms: RoomPool) -> CropBatch:
+    """The fixed held-out crops of ``level`` (rooms never used in training; same for every run)."""
+    s = config.levels[level]
+    rng = np.random.default_rng([0x7A11D, LEVEL_INDEX[level]])
+    return sample_batch(rooms, CropSpec(s.extent, s.cloud_points, s.query_points), config.data, config.validation_crops, rng)
+
+
+def pretrain(
+    levels: list[str],
+    config: TrainConfig,
+    out_dir: Path,
+    checkpoint_dir: Path,
+    *,
+    resume: bool = False,
+    device: torch.device | str = "cpu",
+) -> dict[str, LevelResult]:
+    """Train ``levels`` (in coarse, middle, fine order) and write their weights into ``out_dir``.
+
+    The fine level uses the middle level's final checkpoint and ``<out_dir>/middle.pt``, so it can
+    run alone after an earlier ``middle``.
+    """
+    order = [lvl for lvl in OCCUPANCY_LEVELS if lvl in levels]
+    if not order or len(order) != len(set(levels)):
+        raise NicepipeError(f"pretrain levels must be among {OCCUPANCY_LEVELS}, got {levels}")
+    if "fine" in order and "middle" not in order:
+        load_frozen_middle(checkpoint_dir, out_dir, config)  # fail before the slow part if the middle level is missing
+    pool = RoomPool.build(training_room_seeds(config.seed, config.data.pool_rooms), config.data.surface_points, "pretrain rooms")
+    held_out = RoomPool.build(held_out_room_seeds(config.validation_rooms, skip=100), config.data.surface_points, "held-out rooms")
+    common = {
+        "command": command_line(),
+        "seed": config.seed,
+        "code_version": code_version(),
+        "data": asdict(config.data),
+        "training_room_seeds": [training_room_seeds(config.seed, config.data.pool_rooms)[i] for i in (0, -1)],
+        "encoder": asdict(config.encoder),
+        "torch": torch.__version__,
+        "device": str(device),
+        "torch_threads": torch.get_num_threads(),
+    }
+    results: dict[str, LevelResult] = {}
+    for level in order:
+        middle = load_frozen_middle(checkpoint_dir, out_dir, config, device) if level == "fine" else None
+        results[level] = train_level(level, config, pool, validation_batch(level, config, held_out), out_dir, checkpoint_dir,
+                                     resume=resume, middle=middle, record_common=common, device=device)
+    return results

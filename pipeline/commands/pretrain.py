@@ -1,0 +1,60 @@
+"""``nicepipe pretrain --level coarse|middle|fine|all``: train the occupancy decoders on
+procedural rooms and write ``<out>/<level>.pt`` plus the ``pretrain.json`` record.
+
+Calls :func:`nicepipe.decoder_pretrain.train.pretrain`. Default ``--out``: the checkout's
+``decoders/`` folder (the shipped weights) when run from a git checkout, else
+``<workspace>/decoders``. Checkpoints go to ``<workspace>/pretrain/checkpoints`` so that the
+weights folder holds only what ships.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+
+def default_out_dir(workspace: Path) -> Path:
+    from nicepipe.decoder_pretrain.record import repository_root
+
+    root = repository_root()
+    return root / "decoders" if root is not None else workspace / "decoders"
+
+
+@click.command()
+@click.option("--level", type=click.Choice(["coarse", "middle", "fine", "all"]), default="all", show_default=True,
+              help="Which decoder to train; the fine level needs a trained middle level.")
+@click.option("--iters", type=int, default=None, help="Steps per level (default: each level's shipped setting).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Weights folder (default: the checkout's decoders/, else <workspace>/decoders).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Run seed (rooms, batches, initialisation).")
+@click.option("--resume", is_flag=True, help="Continue from the last checkpoint of each level.")
+@click.option("--rooms", type=int, default=None, help="Procedural rooms in the training pool (default 32).")
+@click.option("--threads", type=int, default=None, help="torch CPU threads (default: min(2, CPU count)).")
+@click.pass_obj
+def pretrain(obj, level, iters, out, seed, resume, rooms, threads) -> None:  # noqa: ANN001
+    """Pretrain the coarse, mid and fine occupancy decoders (ConvONet on procedural rooms)."""
+    from dataclasses import replace
+
+    import torch
+
+    from nicepipe.decoder_pretrain.train import TrainConfig, pretrain as run_pretrain
+    from nicepipe.errors import NicepipeError
+    from nicepipe.pipeline.workspace import ensure_writable_dir
+
+    torch.set_num_threads(threads if threads is not None else max(1, min(2, os.cpu_count() or 1)))
+    config = TrainConfig(seed=seed)
+    if iters is not None:
+        config = config.with_iterations(iters)
+    if rooms is not None:
+        if rooms <= 0:
+            raise NicepipeError(f"--rooms must be positive, got {rooms}")
+        config = replace(config, data=replace(config.data, pool_rooms=rooms))
+    out_dir = ensure_writable_dir(out if out is not None else default_out_dir(obj.workspace))
+    ckpt_dir = ensure_writable_dir(obj.workspace / "pretrain" / "checkpoints" / f"seed{seed}")
+    levels = ["coarse", "middle", "fine"] if level == "all" else [level]
+    results = run_pretrain(levels, config, out_dir, ckpt_dir, resume=resume, device=obj.device)
+    for name, r in results.items():
+        click.echo(f"{name:7s} {r.iterations} steps  loss {r.loss:.4f}  held-out IoU {r.val_iou:.4f}  "
+                   f"{r.seconds:.0f} s  -> {r.weights}")

@@ -1,0 +1,112 @@
+"""The ``decoders eval`` protocol on tiny budgets, and the shipped weights against relaxed targets."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nicepipe.datasets.synthetic_scene import generate_room
+from nicepipe.decoder_pretrain.data import held_out_room_seeds, training_room_seeds
+from nicepipe.decoder_pretrain.evaluate import (
+    FAST_PROTOCOL,
+    EvalProtocol,
+    evaluate_decoders,
+    labelled_points,
+    random_decoders,
+)
+from nicepipe.pipeline.decoders import default_weights_dir, load_pretrained, save_decoder
+
+TINY = EvalProtocol(rooms=1, test_points=4000, fit_pool=8000, batch=2000, short_iters=5, standard_iters=15)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: the shared 2-core machine runs other work; two threads then oversubscribe."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _save(decoders, folder: Path) -> Path:
+    for level, dec in decoders.items():
+        save_decoder(folder / f"{level}.pt", dec, {"test": True})
+    return folder
+
+
+def test_held_out_rooms_are_never_training_rooms():
+    held = set(held_out_room_seeds(10)) | set(held_out_room_seeds(10, skip=100))
+    for seed in (0, 1, 99_999):
+        assert not held & set(training_room_seeds(seed, 10_000))
+
+
+def test_labelled_points_half_uniform_half_near_the_surface():
+    room = generate_room(held_out_room_seeds(1)[0])
+    pts = labelled_points(room, 2000, 0.05, np.random.default_rng(0))
+    lo, hi = room.bounds
+    uni = pts.points[~pts.near].numpy()
+    assert pts.near.sum().item() == 1000
+    assert (uni >= lo - 1e-5).all() and (uni <= hi + 1e-5).all()
+    assert torch.equal(pts.occupied, torch.from_numpy(room.occupancy(pts.points.numpy().astype(np.float64))))
+    # every near point is within 5 cm of a dense sample of the surface
+    from scipy.spatial import cKDTree
+
+    surface, _ = room.sample_surface(400_000, np.random.default_rng(1))
+    dist, _ = cKDTree(surface).query(pts.points[pts.near].numpy())
+    assert np.quantile(dist, 0.99) < 0.055
+
+
+def test_baseline_decoders_as_weights_give_the_baseline_numbers(tmp_path):
+    """Known answer: when the 'pretrained' decoders are the baseline's own random decoders, every
+    figure equals its random counterpart (same rooms, points, grids and batches)."""
+    folder = _save(random_decoders(TINY.seed), tmp_path)
+    res = evaluate_decoders(folder, TINY)
+    assert set(res["levels"]) == {"coarse", "middle", "fine"}
+    for entry in res["levels"].values():
+        for key in ("iou", "iou_near", "iou_short"):
+            assert 0.0 <= entry[key] <= 1.0
+            assert entry[key] == entry[key + "_random"]
+    assert res["zero_residual_max"] > 0  # a random fine decoder is no zero-residual decoder
+    assert res["targets"]["zero_residual<1e-3"] is False
+    json.dumps(res)
+
+
+def test_other_decoders_give_other_numbers_and_fitting_improves(tmp_path):
+    folder = _save(random_decoders(123), tmp_path)
+    short = evaluate_decoders(folder, replace(TINY, standard_iters=5))
+    longer = evaluate_decoders(folder, replace(TINY, standard_iters=40))
+    mid_s, mid_l = short["levels"]["middle"], longer["levels"]["middle"]
+    assert mid_s["iou"] != mid_s["iou_random"]
+    assert mid_l["iou"] > mid_s["iou"]  # 40 Adam steps fit the room better than 5
+
+
+def test_cli_eval_json_fast(nicepipe, tmp_path):
+    folder = _save(random_decoders(5), tmp_path)
+    r = nicepipe("decoders", "eval", "--weights", folder, "--json", "--fast", "--threads", "1")
+    assert r.exit_code == 0, r
+    res = json.loads(r.stdout)
+    assert {"coarse", "middle", "fine"} == set(res["levels"])
+    assert {"iou", "iou_near", "iou_short", "iou_random", "iou_near_random", "iou_short_random"} <= set(res["levels"]["middle"])
+    assert res["protocol"]["standard_iters"] == FAST_PROTOCOL.standard_iters
+    missing = nicepipe("decoders", "eval", "--weights", tmp_path / "nothing", "--fast")
+    assert missing.exit_code == 1 and "missing" in missing.stderr
+
+
+@pytest.mark.slow
+def test_shipped_weights_are_a_prior():
+    """The shipped decoders load strictly and, on the fast budget, beat random decoders where a
+    prior shows (speed, near-surface accuracy) and keep the zero-residual property (relaxed
+    versions of the issue's targets; `nicepipe decoders eval` checks the real ones)."""
+    load_pretrained(default_weights_dir())
+    res = evaluate_decoders(None, FAST_PROTOCOL)
+    mid, fine, coarse = res["levels"]["middle"], res["levels"]["fine"], res["levels"]["coarse"]
+    assert mid["iou_short"] >= mid["iou_short_random"] + 0.05
+    assert mid["iou_near"] >= mid["iou_near_random"] + 0.03
+    assert fine["iou"] >= mid["iou"] - 0.02
+    assert coarse["iou_short"] > coarse["iou_short_random"]
+    assert res["zero_residual_max"] < 1e-2

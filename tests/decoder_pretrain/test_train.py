@@ -1,0 +1,202 @@
+"""The pretraining loop on tiny budgets: learning, resume = uninterrupted, determinism, the
+zero-residual regulariser, strict loading of the written weights, and the CLI."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nicepipe.decoder_pretrain.data import CropSpec, DataConfig, RoomPool, held_out_room_seeds, sample_batch, training_room_seeds
+from nicepipe.decoder_pretrain.train import (
+    LevelModel,
+    LevelSettings,
+    TrainConfig,
+    build_models,
+    crop_geometry,
+    interpolate_crops,
+    load_frozen_middle,
+    train_level,
+    validation_batch,
+)
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.decoders import load_decoder, load_pretrained
+from nicepipe.pipeline.grids import FeatureGrid
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: the shared 2-core machine runs other work; two threads then oversubscribe."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny_config(iterations: int = 4, seed: int = 0) -> TrainConfig:
+    """Real level geometry (metric voxel sizes), tiny crops and point counts."""
+    levels = {
+        "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=iterations, batch=2, cloud_points=256, query_points=256),
+        "middle": LevelSettings(0.32, (8, 8, 11), 2, iterations=iterations, batch=2, cloud_points=256, query_points=512),
+        "fine": LevelSettings(0.16, (9, 9, 21), 2, iterations=iterations, batch=2, cloud_points=256, query_points=512,
+                              reg_weight=10.0, reg_points=256),
+    }
+    return TrainConfig(seed=seed, data=DataConfig(pool_rooms=2, surface_points=3000), levels=levels,
+                       validation_rooms=1, validation_crops=2, eval_every=2, checkpoint_every=2)
+
+
+@pytest.fixture(scope="module")
+def pools():
+    cfg = tiny_config()
+    return (RoomPool.build(training_room_seeds(0, 2), cfg.data.surface_points),
+            RoomPool.build(held_out_room_seeds(1, skip=100), cfg.data.surface_points))
+
+
+def _train(level, cfg, pools, tmp: Path, **kw):
+    pool, held = pools
+    middle = load_frozen_middle(tmp / "ckpt", tmp / "out", cfg) if level == "fine" else None
+    return train_level(level, cfg, pool, validation_batch(level, cfg, held), tmp / "out", tmp / "ckpt", middle=middle, **kw)
+
+
+def _state(path: Path, level: str) -> dict[str, torch.Tensor]:
+    return load_decoder(path, level).state_dict()
+
+
+def test_crop_lookup_is_the_runtime_grid_lookup():
+    """interpolate_crops on B crops == FeatureGrid.interpolate of each crop's own grid."""
+    settings = LevelSettings(0.32, (5, 4, 6), 1, iterations=1)
+    geom = crop_geometry(settings)
+    grids = torch.randn(2, 3, 5, 4, 6)
+    origin = torch.tensor([[1.0, 2.0, -0.5], [-3.0, 0.0, 0.2]])
+    world = origin[:, None, :] + torch.rand(2, 50, 3) * 1.6 - 0.1  # some points outside: border clamp
+    got = interpolate_crops(geom, grids, world - origin[:, None, :]).reshape(2, 50, 3)
+    for b in range(2):
+        grid = FeatureGrid(torch.stack([origin[b], origin[b] + torch.tensor(settings.extent)]), 0.32, channels=3, init="zero")
+        with torch.no_grad():
+            grid.features.copy_(grids[b].permute(1, 2, 3, 0).reshape(-1, 3))
+        torch.testing.assert_close(got[b], grid.interpolate(world[b]), atol=1e-5, rtol=1e-5)
+
+
+def test_batches_are_seeded_and_labels_exact(pools):
+    pool, _ = pools
+    cfg = tiny_config()
+    spec = CropSpec(cfg.levels["middle"].extent, 128, 256)
+    a = sample_batch(pool, spec, cfg.data, 2, np.random.default_rng(5))
+    b = sample_batch(pool, spec, cfg.data, 2, np.random.default_rng(5))
+    c = sample_batch(pool, spec, cfg.data, 2, np.random.default_rng(6))
+    assert torch.equal(a.queries, b.queries) and torch.equal(a.labels, b.labels)
+    assert not torch.equal(a.queries, c.queries)
+    # queries lie in their crop box and are half near-surface
+    local = a.queries - a.origin[:, None, :]
+    ext = torch.tensor(spec.extent)
+    assert (local >= -1e-4).all() and (local <= ext + 1e-4).all()
+    assert a.near.float().mean().item() == pytest.approx(0.5)
+    assert 0 < a.labels.mean().item() < 1
+
+
+def test_loss_decreases(pools, tmp_path):
+    cfg = replace(tiny_config(40), checkpoint_every=100, eval_every=100)
+    res = _train("middle", cfg, pools, tmp_path)
+    bce = [h["bce"] for h in res.history]
+    assert np.mean(bce[-8:]) < 0.5 * np.mean(bce[:4])
+
+
+def test_resume_equals_uninterrupted_and_runs_are_deterministic(pools, tmp_path):
+    cfg = tiny_config(6)
+    full = _train("middle", cfg, pools, tmp_path / "a")
+    assert _train("middle", cfg, pools, tmp_path / "b", stop_after=3) is None
+    assert not (tmp_path / "b" / "out" / "middle.pt").exists()  # an interrupted level ships nothing
+    resumed = _train("middle", cfg, pools, tmp_path / "b", resume=True)
+    sa, sb = _state(full.weights, "middle"), _state(resumed.weights, "middle")
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert [h["loss"] for h in full.history] == [h["loss"] for h in resumed.history]
+    # another seed gives other weights
+    other = _train("middle", tiny_config(6, seed=1), pools, tmp_path / "c")
+    so = _state(other.weights, "middle")
+    assert not all(torch.equal(sa[k], so[k]) for k in sa)
+
+
+def test_resume_refuses_other_settings(pools, tmp_path):
+    _train("coarse", tiny_config(2), pools, tmp_path)
+    with pytest.raises(NicepipeError, match="other settings"):
+        _train("coarse", tiny_config(3), pools, tmp_path, resume=True)
+
+
+def test_fine_needs_the_middle_level(tmp_path):
+    with pytest.raises(NicepipeError, match="--level middle"):
+        load_frozen_middle(tmp_path / "ckpt", tmp_path / "out", tiny_config())
+
+
+def _residual_mean(level_model: LevelModel, batch, seed: int) -> float:
+    with torch.no_grad():
+        _, mid_grids = level_model.logits(batch)
+        return float(level_model.zero_residual(batch, mid_grids, torch.Generator().manual_seed(seed)).mean())
+
+
+def test_zero_residual_regulariser_drives_the_residual_to_zero(pools, tmp_path):
+    """The paper's regulariser (residual="regularised"): the same fine training with and without it;
+    with it |f²(p, [φ¹, 0])| on fresh points and mid features is several times smaller."""
+    cfg = replace(tiny_config(2), checkpoint_every=100, eval_every=100)
+    _train("middle", cfg, pools, tmp_path)
+    middle = load_frozen_middle(tmp_path / "ckpt", tmp_path / "out", cfg)
+    spec = CropSpec(cfg.levels["fine"].extent, 256, 256)
+    batch = sample_batch(pools[1], spec, cfg.data, 2, np.random.default_rng(123))
+    means = {}
+    for weight in (0.0, 100.0):
+        fine = replace(cfg.levels["fine"], iterations=40, lr=3e-3, residual="regularised", reg_weight=weight)
+        cfg_w = replace(cfg, levels={**cfg.levels, "fine": fine})
+        out = tmp_path / f"w{weight:g}"
+        res = train_level("fine", cfg_w, pools[0], validation_batch("fine", cfg_w, pools[1]), out, tmp_path / f"ck{weight:g}", middle=middle)
+        enc, _ = build_models("fine", cfg_w)
+        model = LevelModel("fine", fine, enc, load_decoder(res.weights, "fine"), middle)
+        means[weight] = _residual_mean(model, batch, 99)
+    assert means[100.0] < 0.25 * means[0.0], means
+
+
+def test_written_weights_load_strictly_and_record_is_complete(pools, tmp_path):
+    cfg = tiny_config(2)
+    for level in ("coarse", "middle", "fine"):
+        _train(level, cfg, pools, tmp_path, record_common={"command": "test", "seed": 0})
+    decoders = load_pretrained(tmp_path / "out")
+    assert set(decoders) == {"coarse", "middle", "fine"}
+    record = json.loads((tmp_path / "out" / "pretrain.json").read_text())
+    assert list(record["levels"]) == ["coarse", "middle", "fine"]
+    assert record["levels"]["fine"]["iterations"] == 2
+    assert "val_iou" in record["levels"]["middle"]["metrics"]
+    # a corrupt file is refused with its name
+    (tmp_path / "out" / "fine.pt").write_bytes(b"not a torch file")
+    with pytest.raises(NicepipeError, match="fine.pt"):
+        load_pretrained(tmp_path / "out")
+
+
+def test_cli_pretrain_all_tiny(nicepipe, tmp_path):
+    out = tmp_path / "weights"
+    r = nicepipe("pretrain", "--level", "all", "--iters", "2", "--rooms", "1", "--out", out, "--threads", "1")
+    assert r.exit_code == 0, r
+    assert "fine" in r.stdout and "held-out IoU" in r.stdout
+    load_pretrained(out)
+    record = json.loads((out / "pretrain.json").read_text())
+    assert record["seed"] == 0 and "pretrain" in record["command"]
+    assert all(record["levels"][lvl]["iterations"] == 2 for lvl in ("coarse", "middle", "fine"))
+    assert "code_version" in record
+    bad = nicepipe("pretrain", "--level", "fine", "--iters", "2", "--rooms", "1", "--out", tmp_path / "empty", "--seed", "7")
+    assert bad.exit_code == 1 and "--level middle" in bad.stderr
+
+
+def test_exact_residual_is_zero_for_a_zero_fine_feature_and_still_learns(pools, tmp_path):
+    cfg = tiny_config(3)
+    _train("middle", cfg, pools, tmp_path)
+    res = _train("fine", cfg, pools, tmp_path)
+    assert res.history[0]["loss"] != res.history[-1]["loss"]
+    fine = load_decoder(res.weights, "fine")
+    gen = torch.Generator().manual_seed(0)
+    points = torch.randn(2000, 3, generator=gen) * 5.0
+    mid = torch.randn(2000, 32, generator=gen) * torch.logspace(-3, 1, 2000)[:, None]
+    zero = fine(points, torch.cat([mid, torch.zeros_like(mid)], dim=1))
+    assert zero.abs().max().item() == 0.0
+    assert fine(points, torch.cat([mid, torch.randn(2000, 32, generator=gen)], dim=1)).abs().max() > 0
+    assert json.loads((tmp_path / "out" / "pretrain.json").read_text())["levels"]["fine"]["metrics"]["zero_residual_max"] == 0.0
