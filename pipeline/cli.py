@@ -29,6 +29,8 @@ COMMANDS: dict[str, str] = {
     "pretrain": "nicepipe.pipeline.commands.pretrain:pretrain",
     "decoders": "nicepipe.pipeline.commands.decoders:decoders",
     "reference": "nicepipe.pipeline.commands.reference:reference",
+    "reconstruct": "nicepipe.pipeline.commands.reconstruct:reconstruct",
+    "mesh": "nicepipe.pipeline.commands.mesh:mesh",
 }
 
 

@@ -41,6 +41,11 @@ class TrackingConfig:
     """lambda_pt, weight of the photometric term"""
     use_color: bool = True
     """add the photometric term at all"""
+    variance_floor: float = 1e-4
+    """added to the rendered depth variance (m^2) before dividing by its square root. The
+    reference code adds 1e-10; but once occupancies saturate, a ray's variance is exactly 0 and
+    its pixel's loss becomes 1e5 times its depth error, which swamps the frame's loss. 1e-4 caps
+    the weight at a 1 cm standard deviation."""
     outlier_factor: float = 10.0
     """pixels whose loss exceeds this times the frame's median are dropped (dynamic objects)"""
     constant_velocity: bool = True

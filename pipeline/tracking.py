@@ -57,9 +57,10 @@ def tracking_field(scene: SceneModel, observed: ObservedSpace | None, use_color:
 
 def per_pixel_loss(out: RenderOutput, depth: Tensor, rgb: Tensor, config: TrackingConfig) -> Tensor:
     """(N,) the tracking loss of each ray (paper Eq. 9 and the photometric term)."""
-    geo = (depth - out.depth).abs() / torch.sqrt(out.var + VAR_EPS)
+    floor = max(config.variance_floor, VAR_EPS)
+    geo = (depth - out.depth).abs() / torch.sqrt(out.var + floor)
     if out.depth_coarse is not None:
-        geo = geo + (depth - out.depth_coarse).abs() / torch.sqrt(out.var_coarse + VAR_EPS)
+        geo = geo + (depth - out.depth_coarse).abs() / torch.sqrt(out.var_coarse + floor)
     if config.use_color and out.color is not None and config.color_weight > 0:
         geo = geo + config.color_weight * (rgb - out.color).abs().sum(dim=1)
     return geo

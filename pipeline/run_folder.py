@@ -1,0 +1,64 @@
+"""Reading a finished (or interrupted) run folder back: config, scene, poses, observed space.
+
+Meshing, evaluation and the TSDF baseline all start from a run folder; this is the one place
+that knows how a run is stored (see ``reconstruct.py`` for the writer).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline import checkpoint as ckpt
+from nicepipe.pipeline.config import RunConfig, load_saved_config
+from nicepipe.pipeline.observed import ObservedSpace
+from nicepipe.pipeline.scene import SceneModel
+
+
+@dataclass
+class LoadedRun:
+    run_dir: Path
+    config: RunConfig
+    meta: dict  # run.json
+    scene: SceneModel
+    poses: np.ndarray  # (n_done, 4, 4) estimated c2w of the frames processed
+    frames: list[int]  # sequence indices of those frames
+    observed: ObservedSpace
+    keyframes: list[int]  # positions in ``frames``
+
+    @property
+    def sequence_path(self) -> Path:
+        return Path(self.meta["sequence"])
+
+
+def load_run(run_dir: Path, device: str | torch.device = "cpu") -> LoadedRun:
+    """The state of the run's latest checkpoint (errors name what is missing)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise NicepipeError(f"run folder {run_dir} does not exist")
+    for name in ("config.yaml", "run.json"):
+        if not (run_dir / name).is_file():
+            raise NicepipeError(f"run folder {run_dir} has no {name}: not a nicepipe run")
+    config = load_saved_config(run_dir / "config.yaml")
+    meta = json.loads((run_dir / "run.json").read_text())
+    state = ckpt.load_checkpoint(ckpt.latest_checkpoint(run_dir), map_location=device)
+    bound = torch.as_tensor(np.asarray(meta["bound"]), dtype=torch.float32)
+    # decoders come from the checkpoint's state dict, so the random-decoder baseline reloads too
+    scene = SceneModel(bound, config.scene, None, torch.Generator().manual_seed(0)).to(device)
+    try:
+        scene.load_state_dict(state["scene"])
+    except RuntimeError as exc:
+        raise NicepipeError(f"checkpoint of {run_dir} does not fit its config.yaml ({str(exc).splitlines()[0]})") from exc
+    scene.requires_grad_(False)
+    observed = ObservedSpace(scene.grids.middle)
+    observed.load_state_dict(state["observed"])
+    done = int(state["next_frame"])
+    return LoadedRun(
+        run_dir, config, meta, scene, np.asarray(state["poses"][:done]), list(state["frames"][:done]), observed,
+        [int(k) for k in state["keyframes"]["indices"]],
+    )

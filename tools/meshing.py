@@ -1,0 +1,122 @@
+"""Mesh extraction from a scene model (paper Sec. 3.5 / supplementary; PAPER.md "Meshing").
+
+Marching cubes (scikit-image) on the fine occupancy at level 0.5 (logit 0), queried in chunks
+over the scene bound; vertex colours from the colour decoder. Space the mid/fine levels never
+observed takes the coarse level's prediction inside coarse voxels that were partially observed,
+and is coloured cyan; all other unobserved space is empty (occupancy 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from nicepipe.errors import NicepipeError
+from nicepipe.o3d import open3d
+from nicepipe.pipeline.observed import ObservedSpace
+from nicepipe.pipeline.scene import SceneModel
+from nicepipe.progress import progress
+
+PREDICTED_COLOUR = np.array([0.0, 1.0, 1.0])  # cyan, as in the paper's figures
+
+
+@dataclass
+class MeshSettings:
+    resolution: int = 256
+    """grid points along the longest side of the bound (the reference code's 256; 512 for quality)"""
+    voxel_size: float | None = None
+    """metres between grid points; overrides ``resolution``"""
+    predict: bool = True
+    """fill unobserved space inside partially observed coarse voxels with the coarse prediction"""
+    chunk: int = 65536
+
+
+def _coarse_cells_observed(scene: SceneModel, observed: ObservedSpace) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """bool per coarse cell: holds at least one observed mid vertex; with the coarse origin and voxel."""
+    coarse = scene.grids.coarse
+    mids = scene.grids.middle.vertex_positions()[observed.mask]
+    cells = torch.tensor(coarse.shape) - 1
+    flags = torch.zeros(int(cells.prod()), dtype=torch.bool)
+    if len(mids):
+        ijk = torch.floor((mids.cpu() - coarse.origin.cpu()) / coarse.voxel_size).to(torch.int64)
+        ijk = torch.minimum(ijk.clamp(min=0), cells - 1)
+        flags[(ijk[:, 0] * cells[1] + ijk[:, 1]) * cells[2] + ijk[:, 2]] = True
+    return flags, coarse.origin.cpu(), coarse.voxel_size
+
+
+@torch.no_grad()
+def occupancy_volume(
+    scene: SceneModel, observed: ObservedSpace | None, settings: MeshSettings
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Occupancy on a regular grid over the bound: (volume (X, Y, Z), origin (3,), spacing, predicted mask)."""
+    bound = scene.bound.cpu().numpy().astype(np.float64)
+    extent = bound[1] - bound[0]
+    spacing = settings.voxel_size or float(extent.max() / (settings.resolution - 1))
+    if spacing <= 0:
+        raise NicepipeError(f"mesh voxel size must be positive, got {spacing}")
+    counts = np.floor(extent / spacing).astype(int) + 1
+    if counts.prod() > 600**3:
+        raise NicepipeError(f"mesh grid of {counts.tolist()} points is too large; lower --resolution")
+    axes = [bound[0, a] + spacing * np.arange(counts[a]) for a in range(3)]
+    occ = np.zeros(int(counts.prod()), dtype=np.float32)
+    predicted = np.zeros(int(counts.prod()), dtype=bool)
+    coarse_flags = _coarse_cells_observed(scene, observed) if (observed is not None and settings.predict) else None
+    device = scene.device
+    yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), -1).reshape(-1, 2)
+    slab = len(yz)
+    for ix in progress(range(counts[0]), desc="mesh", unit="slice"):
+        pts = np.concatenate([np.full((slab, 1), axes[0][ix]), yz], axis=1)
+        p = torch.as_tensor(pts, dtype=torch.float32, device=device)
+        values = []
+        pred = []
+        for s in range(0, slab, settings.chunk):
+            q = p[s : s + settings.chunk]
+            o = scene.query(q, "fine", with_coarse=coarse_flags is not None)
+            if observed is None:
+                values.append(o.occupancy.cpu())
+                pred.append(torch.zeros(len(q), dtype=torch.bool))
+                continue
+            seen = observed.contains(q).cpu()
+            val = torch.where(seen, o.occupancy.cpu(), torch.zeros_like(o.occupancy.cpu()))
+            is_pred = torch.zeros(len(q), dtype=torch.bool)
+            if coarse_flags is not None:
+                flags, origin, size = coarse_flags
+                cells = torch.tensor(scene.grids.coarse.shape) - 1
+                ijk = torch.floor((q.cpu() - origin) / size).to(torch.int64)
+                ijk = torch.minimum(ijk.clamp(min=0), cells - 1)
+                partial = flags[(ijk[:, 0] * cells[1] + ijk[:, 1]) * cells[2] + ijk[:, 2]]
+                is_pred = (~seen) & partial
+                val = torch.where(is_pred, o.coarse_occupancy.cpu(), val)
+            values.append(val)
+            pred.append(is_pred)
+        occ[ix * slab : (ix + 1) * slab] = torch.cat(values).numpy()
+        predicted[ix * slab : (ix + 1) * slab] = torch.cat(pred).numpy()
+    return occ.reshape(counts), bound[0], spacing, predicted.reshape(counts)
+
+
+@torch.no_grad()
+def extract_mesh(scene: SceneModel, observed: ObservedSpace | None, settings: MeshSettings = MeshSettings()):
+    """An Open3D legacy TriangleMesh with vertex colours (world coordinates, metres)."""
+    from skimage import measure
+
+    o3d = open3d()
+    volume, origin, spacing, predicted = occupancy_volume(scene, observed, settings)
+    if volume.max() < 0.5 or volume.min() > 0.5:
+        raise NicepipeError("the occupancy field has no surface inside the bound (nothing observed, or the run diverged)")
+    verts, faces, _, _ = measure.marching_cubes(volume, level=0.5, spacing=(spacing,) * 3)
+    verts = verts + origin
+    device = scene.device
+    colours = []
+    for s in range(0, len(verts), settings.chunk):
+        q = torch.as_tensor(verts[s : s + settings.chunk], dtype=torch.float32, device=device)
+        colours.append(scene.query(q, "color").rgb.clamp(0, 1).cpu().numpy())
+    rgb = np.concatenate(colours).astype(np.float64)
+    if predicted.any():
+        idx = np.clip(np.round((verts - origin) / spacing).astype(int), 0, np.array(volume.shape) - 1)
+        rgb[predicted[idx[:, 0], idx[:, 1], idx[:, 2]]] = PREDICTED_COLOUR
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts.astype(np.float64)), o3d.utility.Vector3iVector(faces.astype(np.int32)))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(rgb)
+    mesh.compute_vertex_normals()
+    return mesh
