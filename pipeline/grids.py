@@ -84,6 +84,9 @@ class Corners:
         self.num_vertices = num_vertices
         self._transposed: tuple[Tensor, Tensor, Tensor] | None = None
 
+    def __iter__(self):  # noqa: ANN204 - ``rows, weights = grid.corners(points)`` unpacks
+        return iter((self.rows, self.weights))
+
     def transposed(self) -> tuple[Tensor, Tensor, Tensor]:
         """(sample point index (N*8,), per-vertex offsets (V,), weights (N*8,)), grouped by vertex."""
         if self._transposed is None:
@@ -221,8 +224,13 @@ class FeatureGrid(nn.Module):
             return self.features
         return self.features.index_copy(0, self.active_index, self.active)
 
-    def lookup(self, corners: Corners) -> Tensor:
-        """Features (N, C) at precomputed :meth:`corners` (lets grids of equal geometry share them)."""
+    def lookup(self, corners: Corners | Tensor, weights: Tensor | None = None) -> Tensor:
+        """Features (N, C) at precomputed :meth:`corners` (lets grids of equal geometry share them);
+        also accepts the unpacked ``rows`` (N, 8), ``weights`` (N, 8), e.g. a subset of them."""
+        if not isinstance(corners, Corners):
+            if weights is None:
+                raise ValueError("grid lookup: pass a Corners object, or rows and weights")
+            corners = Corners(corners, weights, self.num_vertices)
         return _WeightedRowSum.apply(self.table(), corners.weights, corners)
 
     def interpolate(self, points: Tensor) -> Tensor:

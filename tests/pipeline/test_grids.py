@@ -174,4 +174,6 @@ def test_bounds_helpers_and_scene_grids_initialisation():
     pts = torch.rand(100, 3) * (d[1] - d[0]) + d[0]
     feats = grids.interpolate(pts, ("coarse", "middle", "fine", "color"))
     assert torch.equal(feats["color"], grids.color.interpolate(pts))
+    rows, w = grids.fine.corners(pts)  # unpacked corners, e.g. to look up a subset
+    assert torch.equal(grids.fine.lookup(rows[:10], w[:10]), grids.fine.interpolate(pts[:10]))
     assert torch.equal(feats["middle"], grids.middle.interpolate(pts))
