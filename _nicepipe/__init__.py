@@ -5,3 +5,7 @@ The import package is assembled from the top-level folders of the repository
 """
 
 __version__ = "0.1.0"
+
+from nicepipe import runtime as _runtime
+
+_runtime.apply()

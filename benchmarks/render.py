@@ -38,24 +38,10 @@ from nicepipe.pipeline.camera import Camera, rays_from_pixels
 from nicepipe.pipeline.losses import color_l1, depth_l1, depth_var_weighted
 from nicepipe.pipeline.render import render_rays
 from nicepipe.pipeline.scene import SceneConfig, SceneModel
+from nicepipe.runtime import tune_malloc
 
 ROOM0_BOUND = torch.tensor([[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]])  # reference configs, (3, 2) per axis
 CAMERA = Camera(1200, 680, 600.0, 600.0, 599.5, 339.5)  # Replica
-
-
-def tune_malloc() -> bool:
-    """Keep freed memory in the process (glibc): no mmap for large blocks, no trimming.
-
-    Every pass allocates tens of MB of activations; by default glibc maps each large block fresh
-    and returns it on free, so every pass pays page faults for all of it (measured: zero-filling
-    a 25 MB gradient table cost 130 ms with fresh pages vs 5 ms with reused ones).
-    """
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return False
-    m_trim_threshold, m_mmap_max = -1, -4
-    return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
 
 
 def _pose(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
