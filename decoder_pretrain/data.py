@@ -184,3 +184,28 @@ def sample_batch(pool: RoomPool, spec: CropSpec, config: DataConfig, batch: int,
     stack = [np.stack([c[i] for c in crops]) for i in range(6)]
     f32 = [torch.from_numpy(a.astype(np.float32)) for a in stack[:5]]
     return CropBatch(*f32, torch.from_numpy(stack[5]))
+
+
+def crop_labelled_points(
+    samples: RoomSamples, extent: np.ndarray, n: int, radius: float, config: DataConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A crop of ``extent`` over a room and ``n`` labelled points in it, half uniform in the crop
+    (within the room bounds), half within ``radius`` of a surface (a surface sample moved by a
+    random direction times U[0, radius]). Returns translated (origin (3,), points (n, 3), occupancy (n,)),
+    translated by the same random shift as :func:`sample_crop`."""
+    origin = _crop_origin(samples.bounds, extent, rng)
+    inside = np.flatnonzero(np.all((samples.surface >= origin) & (samples.surface <= origin + extent), axis=1))
+    if inside.size == 0:
+        raise NicepipeError(f"pretrain data: a crop of room {samples.room.seed} holds no surface point")
+    n_uni = n // 2
+    lo = np.maximum(origin, samples.bounds[0])
+    hi = np.minimum(origin + extent, samples.bounds[1])
+    uniform = rng.uniform(lo, hi, size=(n_uni, 3))
+    surf = samples.surface[inside[_pick(inside.size, n - n_uni, rng)]]
+    direction = rng.normal(size=surf.shape)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    near = np.clip(surf + direction * rng.uniform(0.0, radius, size=(len(surf), 1)), origin, origin + extent)
+    pts = np.concatenate([uniform, near])
+    occ = samples.room.occupancy(pts)
+    shift = rng.uniform(-config.max_translation, config.max_translation, size=3)
+    return origin + shift, pts + shift, occ

@@ -44,6 +44,7 @@ from nicepipe.decoder_pretrain.data import (
     training_room_seeds,
 )
 from nicepipe.decoder_pretrain.encoder import EncoderConfig, PointCloudEncoder, grid_table
+from nicepipe.decoder_pretrain.fit_phase import FitPhase, FitPhaseSettings
 from nicepipe.decoder_pretrain.record import code_version, command_line, update_record
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import (
@@ -52,6 +53,7 @@ from nicepipe.pipeline.decoders import (
     DecoderArchitecture,
     OccupancyDecoder,
     load_decoder,
+    read_decoder_metadata,
     save_decoder,
 )
 from nicepipe.pipeline.grids import FeatureGrid
@@ -90,6 +92,8 @@ class LevelSettings:
     |f²(p, [φ¹, 0])| on random points and mid features (paper, supplementary)."""
     reg_points: int = 4096
     """Random points per crop for the zero-residual regulariser."""
+    fit: FitPhaseSettings | None = None
+    """The grid-fitting phase after the encoder phase (:mod:`~nicepipe.decoder_pretrain.fit_phase`); None: none."""
 
     @property
     def extent(self) -> tuple[float, float, float]:
@@ -97,12 +101,17 @@ class LevelSettings:
 
 
 def default_levels() -> dict[str, LevelSettings]:
-    """The shipped settings: about 25-30 minutes for all three levels on 2 idle CPU cores."""
+    """The shipped settings: a short encoder phase, then the grid-fitting phase, which measured
+    here is what makes the decoders a fast prior (see :mod:`~nicepipe.decoder_pretrain.fit_phase`).
+    About 25-30 minutes for all three levels on the shared 2-core machine."""
     return {
-        "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=500, batch=8),
-        "middle": LevelSettings(0.32, (16, 16, 12), 2, iterations=1500, batch=4),
+        "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=200, batch=8,
+                                fit=FitPhaseSettings(steps=1000, slots=4, batch=10_000)),
+        "middle": LevelSettings(0.32, (16, 16, 12), 2, iterations=400, batch=4,
+                                fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=200)),
         # 2.56 m x 2.56 m x 3.2 m: exactly 8 x 8 x 10 mid voxels, so the mid grid of a crop aligns
-        "fine": LevelSettings(0.16, (17, 17, 21), 2, iterations=1500, batch=4, reg_weight=10.0),
+        "fine": LevelSettings(0.16, (17, 17, 21), 2, iterations=300, batch=4, reg_weight=100.0,
+                              fit=FitPhaseSettings(steps=2000, slots=8, batch=10_000, grid_life=300, mid_warmup=100)),
     }
 
 
@@ -125,11 +134,16 @@ class TrainConfig:
     def with_iterations(self, iterations: int) -> "TrainConfig":
         if iterations <= 0:
             raise NicepipeError(f"--iters must be positive, got {iterations}")
-        return replace(self, levels={k: replace(v, iterations=iterations) for k, v in self.levels.items()})
+        def cut(v: LevelSettings) -> LevelSettings:
+            fit = replace(v.fit, steps=iterations, grid_life=min(v.fit.grid_life, max(2, iterations)),
+                          mid_warmup=min(v.fit.mid_warmup, max(1, iterations // 2))) if v.fit is not None else None
+            return replace(v, iterations=iterations, fit=fit)
+
+        return replace(self, levels={k: cut(v) for k, v in self.levels.items()})
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d["levels"] = {k: asdict(v) for k, v in self.levels.items()}
+        d["levels"] = {k: asdict(v) for k, v in self.levels.items()}  # asdict recurses into fit
         return d
 
 
@@ -144,6 +158,8 @@ class LevelResult:
     seconds: float
     history: list[dict[str, float]]
     weights: Path | None = None
+    metrics: dict[str, Any] = field(default_factory=dict)
+    """Everything recorded for the level (encoder phase, fitting phase, zero residual)."""
 
 
 # ---------------------------------------------------------------------------- pieces
@@ -205,7 +221,10 @@ class FrozenMiddle:
 
     encoder: PointCloudEncoder
     decoder: OccupancyDecoder
+    """The decoder the encoder was trained with (end of the middle encoder phase)."""
     settings: LevelSettings
+    shipped: OccupancyDecoder | None = None
+    """``<out>/middle.pt`` (after its grid-fitting phase): what the fine residual is added to at run time."""
 
 
 class LevelModel:
@@ -310,6 +329,64 @@ def _level_key(config: TrainConfig, level: str) -> dict[str, Any]:
     return key
 
 
+def _key_digest(config: TrainConfig, level: str) -> str:
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(_level_key(config, level), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder: OccupancyDecoder, pool: RoomPool,
+               checkpoint_dir: Path, resume: bool, middle: FrozenMiddle | None, device: torch.device | str,
+               stop_after: int | None) -> dict[str, float] | None:
+    """Run (or resume) the grid-fitting phase of ``level`` on ``decoder`` in place; returns metrics,
+    or None when stopped early (``stop_after`` fitting steps) with a checkpoint."""
+    from nicepipe.progress import progress
+
+    fit = settings.fit
+    voxels = {"coarse": {"coarse": settings.voxel_size}, "middle": {"middle": settings.voxel_size},
+              "fine": {"middle": middle.settings.voxel_size if middle else 0.32, "fine": settings.voxel_size}}[level]
+    phase = FitPhase(level, decoder, fit, voxels, settings.extent, pool, config.data, config.seed, LEVEL_INDEX[level],
+                     middle=middle.shipped if middle is not None else None, device=device)
+    exact = level == "fine" and settings.residual == "exact"
+    project = project_exact_residual if exact else None
+    regulariser = None
+    if level == "fine" and not exact and settings.reg_weight > 0:
+        def regulariser(slot, points, gen):  # noqa: ANN001, ANN202 - |f2(p, [phi1, 0])| at the batch's points
+            mid = slot.grids["middle"].interpolate(points).detach()
+            half = mid.shape[0] // 2
+            sigma = torch.exp(torch.empty(mid.shape[0] - half, 1).uniform_(math.log(0.003), math.log(3.0), generator=gen))
+            mid = torch.cat([mid[:half], (torch.randn(mid.shape[0] - half, mid.shape[1], generator=gen) * sigma).to(mid.device)])
+            r = decoder(points, torch.cat([mid, torch.zeros_like(mid)], dim=1)).abs()
+            return settings.reg_weight * (r.mean() + r.pow(2).mean())
+    path = Path(checkpoint_dir) / f"{level}.fit.ckpt"
+    start, losses = 0, []
+    if resume and path.is_file():
+        payload = _load_checkpoint(path, level, config)
+        phase.load_state_dict(payload["phase"])
+        start, losses = int(payload["iteration"]), list(payload["losses"])
+    bar = progress(range(start, fit.steps), total=fit.steps - start, desc=f"pretrain {level} (grid fitting)", unit="step")
+    fit_iou = float("nan")
+    decoder.train()
+    for step in bar:
+        out = phase.step(step, occupancy_bce, project, regulariser)
+        losses.append(out["bce"])
+        done = step + 1
+        if done % 50 == 0 or done == fit.steps:
+            fit_iou = phase.slot_iou()
+        bar.set_postfix(loss=f"{out['bce']:.4f}", fit_iou=f"{fit_iou:.3f}")
+        stopping = stop_after is not None and done >= stop_after
+        if done % config.checkpoint_every == 0 or done == fit.steps or stopping:
+            _save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "level": level, "iteration": done, "config": _level_key(config, level),
+                                    "phase": phase.state_dict(), "losses": losses})
+        if stopping:
+            bar.close()
+            return None
+    bar.close()
+    tail = losses[-max(1, len(losses) // 10):]
+    return {"fit_bce": float(np.mean(tail)) if tail else float("nan"), "fit_slot_iou": phase.slot_iou()}
+
+
 def checkpoint_path(checkpoint_dir: Path, level: str) -> Path:
     return Path(checkpoint_dir) / f"{level}.ckpt"
 
@@ -343,15 +420,16 @@ def load_frozen_middle(checkpoint_dir: Path, out_dir: Path, config: TrainConfig,
     settings = config.levels["middle"]
     if payload["iteration"] != settings.iterations:
         raise NicepipeError(f"middle checkpoint {path} stopped at step {payload['iteration']} of {settings.iterations}; finish it with --level middle --resume")
-    encoder, _ = build_models("middle", config)
+    encoder, decoder = build_models("middle", config)
     encoder.load_state_dict(payload["encoder"])
-    decoder = load_decoder(Path(out_dir) / "middle.pt", "middle", DecoderArchitecture(feature_dim=config.encoder.out_features))
-    for key, value in payload["decoder"].items():
-        if not torch.equal(value, decoder.state_dict()[key]):
-            raise NicepipeError(f"{Path(out_dir) / 'middle.pt'} is not the decoder of checkpoint {path}; retrain the middle level")
-    encoder.requires_grad_(False).eval().to(device)
-    decoder.requires_grad_(False).eval().to(device)
-    return FrozenMiddle(encoder, decoder, settings)
+    decoder.load_state_dict(payload["decoder"])
+    shipped_path = Path(out_dir) / "middle.pt"
+    shipped = load_decoder(shipped_path, "middle", DecoderArchitecture(feature_dim=config.encoder.out_features))
+    if read_decoder_metadata(shipped_path).get("config_key") != _key_digest(config, "middle"):
+        raise NicepipeError(f"{shipped_path} was not trained with these settings and seed; retrain the middle level")
+    for module in (encoder, decoder, shipped):
+        module.requires_grad_(False).eval().to(device)
+    return FrozenMiddle(encoder, decoder, settings, shipped)
 
 
 # ---------------------------------------------------------------------------- the loop
@@ -443,12 +521,18 @@ def train_level(
             bar.close()
             return None
     bar.close()
-    seconds = time.perf_counter() - t0
 
     tail = losses[-max(1, len(losses) // 10):]
-    result = LevelResult(level, settings.iterations, float(np.mean(tail)) if tail else float("nan"), float(val_iou), seconds, history)
+    metrics: dict[str, Any] = {"loss": float(np.mean(tail)) if tail else float("nan"), "val_iou": float(val_iou)}
+    if settings.fit is not None and settings.fit.steps > 0:
+        fit_stop = None if stop_after is None else stop_after - settings.iterations
+        fitted = _fit_phase(level, config, settings, decoder, pool, checkpoint_dir, resume, middle, device, fit_stop)
+        if fitted is None:
+            return None
+        metrics.update(fitted)
+    seconds = time.perf_counter() - t0
+    result = LevelResult(level, settings.iterations, metrics["loss"], float(val_iou), seconds, history)
     decoder.eval()
-    metrics = {"loss": result.loss, "val_iou": result.val_iou}
     if level == "fine":
         with torch.no_grad():
             _, mid_grids = model.logits(validation)
@@ -457,11 +541,14 @@ def train_level(
     metadata = {
         "level": level,
         "seed": config.seed,
+        "config_key": _key_digest(config, level),
         "iterations": settings.iterations,
+        "fit_steps": settings.fit.steps if settings.fit is not None else 0,
         "settings": asdict(settings),
         "metrics": metrics,
         "code_version": code_version(),
     }
+    result.metrics = metrics
     result.weights = save_decoder(Path(out_dir) / f"{level}.pt", decoder, metadata)
     common = dict(record_common or {})
     update_record(Path(out_dir), level, {**metadata, "train_seconds_this_session": round(seconds, 1)}, common)

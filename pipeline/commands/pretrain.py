@@ -56,5 +56,6 @@ def pretrain(obj, level, iters, out, seed, resume, rooms, threads) -> None:  # n
     levels = ["coarse", "middle", "fine"] if level == "all" else [level]
     results = run_pretrain(levels, config, out_dir, ckpt_dir, resume=resume, device=obj.device)
     for name, r in results.items():
-        click.echo(f"{name:7s} {r.iterations} steps  loss {r.loss:.4f}  held-out IoU {r.val_iou:.4f}  "
+        fit = f"  grid-fitting IoU {r.metrics['fit_slot_iou']:.4f}" if "fit_slot_iou" in r.metrics else ""
+        click.echo(f"{name:7s} {r.iterations} steps  loss {r.loss:.4f}  held-out IoU {r.val_iou:.4f}{fit}  "
                    f"{r.seconds:.0f} s  -> {r.weights}")

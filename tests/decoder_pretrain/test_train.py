@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from nicepipe.decoder_pretrain.data import CropSpec, DataConfig, RoomPool, held_out_room_seeds, sample_batch, training_room_seeds
+from nicepipe.decoder_pretrain.fit_phase import FitPhaseSettings
 from nicepipe.decoder_pretrain.train import (
     LevelModel,
     LevelSettings,
@@ -37,13 +38,15 @@ def _one_thread():
     torch.set_num_threads(before)
 
 
-def tiny_config(iterations: int = 4, seed: int = 0) -> TrainConfig:
-    """Real level geometry (metric voxel sizes), tiny crops and point counts."""
+def tiny_config(iterations: int = 4, seed: int = 0, fit_steps: int = 0) -> TrainConfig:
+    """Real level geometry (metric voxel sizes), tiny crops and point counts; ``fit_steps`` > 0
+    adds a tiny grid-fitting phase to every level."""
+    fit = FitPhaseSettings(steps=fit_steps, slots=2, batch=512, region_points=2000, grid_life=3, mid_warmup=1) if fit_steps else None
     levels = {
-        "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=iterations, batch=2, cloud_points=256, query_points=256),
-        "middle": LevelSettings(0.32, (8, 8, 11), 2, iterations=iterations, batch=2, cloud_points=256, query_points=512),
+        "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=iterations, batch=2, cloud_points=256, query_points=256, fit=fit),
+        "middle": LevelSettings(0.32, (8, 8, 11), 2, iterations=iterations, batch=2, cloud_points=256, query_points=512, fit=fit),
         "fine": LevelSettings(0.16, (9, 9, 21), 2, iterations=iterations, batch=2, cloud_points=256, query_points=512,
-                              reg_weight=10.0, reg_points=256),
+                              reg_weight=10.0, reg_points=256, fit=fit),
     }
     return TrainConfig(seed=seed, data=DataConfig(pool_rooms=2, surface_points=3000), levels=levels,
                        validation_rooms=1, validation_crops=2, eval_every=2, checkpoint_every=2)
@@ -105,19 +108,29 @@ def test_loss_decreases(pools, tmp_path):
     assert np.mean(bce[-8:]) < 0.5 * np.mean(bce[:4])
 
 
-def test_resume_equals_uninterrupted_and_runs_are_deterministic(pools, tmp_path):
-    cfg = tiny_config(6)
+@pytest.mark.parametrize("stop", [3, 8])  # inside the encoder phase, inside the grid-fitting phase
+def test_resume_equals_uninterrupted_and_runs_are_deterministic(pools, tmp_path, stop):
+    cfg = tiny_config(6, fit_steps=6)
     full = _train("middle", cfg, pools, tmp_path / "a")
-    assert _train("middle", cfg, pools, tmp_path / "b", stop_after=3) is None
+    assert _train("middle", cfg, pools, tmp_path / "b", stop_after=stop) is None
     assert not (tmp_path / "b" / "out" / "middle.pt").exists()  # an interrupted level ships nothing
     resumed = _train("middle", cfg, pools, tmp_path / "b", resume=True)
     sa, sb = _state(full.weights, "middle"), _state(resumed.weights, "middle")
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
-    assert [h["loss"] for h in full.history] == [h["loss"] for h in resumed.history]
+    assert full.metrics == resumed.metrics
     # another seed gives other weights
-    other = _train("middle", tiny_config(6, seed=1), pools, tmp_path / "c")
+    other = _train("middle", tiny_config(6, seed=1, fit_steps=6), pools, tmp_path / "c")
     so = _state(other.weights, "middle")
     assert not all(torch.equal(sa[k], so[k]) for k in sa)
+
+
+def test_grid_fitting_phase_learns(pools, tmp_path):
+    """The fitting phase alone (no encoder steps to speak of) lowers the BCE of grids fitted through the decoder."""
+    cfg = tiny_config(1, fit_steps=60)
+    cfg = replace(cfg, levels={"middle": replace(cfg.levels["middle"], fit=replace(cfg.levels["middle"].fit, grid_life=30, batch=1024))})
+    res = _train("middle", cfg, pools, tmp_path)
+    assert res.metrics["fit_slot_iou"] > 0.3
+    assert res.metrics["fit_bce"] < 0.5
 
 
 def test_resume_refuses_other_settings(pools, tmp_path):
