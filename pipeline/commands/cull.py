@@ -1,7 +1,9 @@
-"""``nicepipe cull MESH --trajectory FILE --sequence SEQ``: remove what no camera saw.
+"""``nicepipe cull [RUN | MESH --trajectory FILE --sequence SEQ]``: remove what no camera saw.
 
-Calls :func:`nicepipe.tools.culling.cull_mesh_file`; a run-folder mode resolves a run's mesh,
-trajectory and sequence into the same call.
+Plain-file mode calls :func:`nicepipe.tools.culling.cull_mesh_file`; run mode (no
+``--trajectory``; RUN a name or folder, default the latest run) calls
+:func:`nicepipe.tools.run_evaluation.cull_run`, which culls ``<run>/mesh.ply`` with the run's
+trajectory and sequence into ``<run>/mesh_culled.ply``.
 """
 
 from __future__ import annotations
@@ -10,26 +12,42 @@ from pathlib import Path
 
 import click
 
+from nicepipe.errors import NicepipeError
+
 
 @click.command()
-@click.argument("mesh", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--trajectory", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="Camera trajectory (TUM format) whose frusta define the seen space.")
-@click.option("--sequence", required=True, help="Sequence (.h5 path, dataset/scene or scene): intrinsics, and depth for co-slam.")
+@click.argument("target", required=False, metavar="[RUN | MESH]")
+@click.option("--trajectory", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="MESH mode: camera trajectory (TUM format) whose frusta define the seen space.")
+@click.option("--sequence", default=None, help="MESH mode: sequence (.h5 path, dataset/scene or scene): intrinsics, and depth for co-slam.")
 @click.option("--protocol", type=click.Choice(["nice-slam", "co-slam"]), default="nice-slam", show_default=True,
               help="nice-slam: frustum test; co-slam: frustum and occlusion against the sensor depth.")
 @click.option("--tolerance", type=float, default=0.03, show_default=True, help="co-slam: depth tolerance (m).")
 @click.option("--max-dt", type=float, default=0.01, show_default=True, help="Timestamp window (s) matching poses to frames.")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Output mesh (default: <mesh stem>_culled.ply beside MESH).")
+              help="MESH mode: output mesh (default: <mesh stem>_culled.ply beside MESH).")
 @click.pass_obj
-def cull(obj, mesh, trajectory, sequence, protocol, tolerance, max_dt, out) -> None:  # noqa: ANN001
-    """Cull MESH to the space seen by the cameras of a trajectory."""
-    from nicepipe.pipeline.workspace import find_sequence
+def cull(obj, target, trajectory, sequence, protocol, tolerance, max_dt, out) -> None:  # noqa: ANN001
+    """Cull a run's mesh.ply (RUN; default the latest run) or MESH to the space seen by the cameras."""
+    from nicepipe.pipeline.workspace import find_run, find_sequence
     from nicepipe.tools.culling import cull_mesh_file
 
-    summary = cull_mesh_file(mesh, trajectory, find_sequence(obj.workspace, sequence), protocol=protocol,
-                             out=out, tolerance=tolerance, max_dt=max_dt)
+    if trajectory is not None or sequence is not None:
+        if target is None or trajectory is None or sequence is None:
+            raise NicepipeError("culling a mesh file needs MESH, --trajectory and --sequence")
+        mesh = Path(target)
+        summary = cull_mesh_file(mesh, trajectory, find_sequence(obj.workspace, sequence), protocol=protocol,
+                                 out=out, tolerance=tolerance, max_dt=max_dt)
+    else:
+        from nicepipe.tools.run_evaluation import cull_run
+
+        if target is not None and Path(target).suffix.lower() in (".ply", ".obj", ".off", ".stl") and Path(target).is_file():
+            raise NicepipeError(f"culling the mesh file {target} needs --trajectory and --sequence (or give a RUN)")
+        if out is not None:
+            raise NicepipeError("--out is for MESH mode; a run's culled mesh is always <run>/mesh_culled.ply")
+        run_dir = find_run(obj.workspace, target)
+        mesh = run_dir / "mesh.ply"
+        summary = cull_run(run_dir, protocol=protocol, tolerance=tolerance, max_dt=max_dt)
     click.echo(
         f"culled {mesh} ({protocol}, {summary['poses']} poses): {summary['faces_in']} -> {summary['faces_out']} faces, "
         f"written to {summary['out']}"

@@ -1,0 +1,86 @@
+"""The TSDF-Fusion baseline of a run: the sequence's depth fused with the run's estimated poses.
+
+NICE-SLAM's Table 2 compares against "TSDF-Fusion" with NICE-SLAM's own camera poses, fused at
+256^3 and 512^3 voxels over the scene bound (PAPER.md, "Meshing and evaluation"). Fusing the same
+frames with the same poses isolates the map representation: any difference in accuracy or
+completion comes from the neural map, not from tracking.
+
+Output: ``<run>/baseline_tsdf_<label>.ply`` (label ``256``, ``512`` or ``<x>cm`` for a voxel size)
+and ``baseline_tsdf_<label>.json`` (its settings). It is evaluated by the same code as the SLAM
+mesh, ``nicepipe evaluate RUN --mesh-source tsdf-<label>``, into ``<run>/eval_tsdf_<label>/``
+(``tools/run_evaluation.py``). Fusion itself is ``tools/tsdf.py`` (Open3D ``VoxelBlockGrid``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nicepipe.atomic import atomic_path, write_text_atomic
+from nicepipe.errors import NicepipeError
+from nicepipe.tools.run_evaluation import open_run_folder, run_poses, tsdf_label, tsdf_mesh_path
+
+PAPER_RESOLUTIONS = (256, 512)
+
+
+@dataclass(frozen=True)
+class TSDFBaseline:
+    """A written baseline mesh: where, at which voxel size, from how many frames."""
+
+    path: Path
+    label: str
+    voxel_size: float
+    frames: int
+    vertices: int
+    triangles: int
+    seconds: float
+
+
+def tsdf_baseline(
+    run_dir: Path,
+    *,
+    resolution: int | None = 256,
+    voxel: float | None = None,
+    trunc_voxels: float = 4.0,
+    depth_max: float | None = None,
+    device: str = "cpu",
+) -> TSDFBaseline:
+    """Fuse the run's frames with its estimated poses (``trajectory.txt``) and write the mesh.
+
+    ``voxel`` (metres) wins over ``resolution`` (voxels along the longest side of the run's
+    bound, ``run.json``). ``depth_max`` defaults to :class:`~nicepipe.tools.tsdf.TSDFSettings`'.
+    """
+    from nicepipe.datasets.store import Sequence
+    from nicepipe.o3d import open3d
+    from nicepipe.tools.tsdf import TSDFSettings, fuse_mesh, voxel_size_for_resolution
+
+    start = time.perf_counter()
+    run = open_run_folder(run_dir)
+    _, c2w, frames = run_poses(run)
+    if voxel is not None:
+        resolution, label = None, tsdf_label(voxel=voxel)
+    elif resolution is not None:
+        voxel, label = voxel_size_for_resolution(int(resolution), run.bound), tsdf_label(resolution=resolution)
+    else:
+        raise NicepipeError("TSDF baseline: give a resolution (e.g. 256) or a voxel size")
+    extra = {} if depth_max is None else {"depth_max": float(depth_max)}
+    settings = TSDFSettings(voxel_size=float(voxel), trunc_voxels=float(trunc_voxels), **extra)
+    with Sequence(run.sequence) as seq:
+        poses = np.full((len(seq), 4, 4), np.nan)
+        poses[frames] = c2w
+        mesh = fuse_mesh(seq, poses, settings, frames=[int(i) for i in frames], device=device, desc=f"TSDF baseline {label}")
+    out = tsdf_mesh_path(run.path, label)
+    with atomic_path(out) as tmp:
+        ply = tmp.with_suffix(".ply")  # Open3D picks the format from the suffix
+        if not open3d().io.write_triangle_mesh(str(ply), mesh):
+            raise NicepipeError(f"cannot write {out}")
+        ply.replace(tmp)
+    result = TSDFBaseline(out, label, float(voxel), int(len(frames)), len(mesh.vertices), len(mesh.triangles), time.perf_counter() - start)
+    info = {**asdict(result), "path": str(out), "settings": asdict(settings), "poses": str(run.trajectory), "sequence": str(run.sequence),
+            "bound": run.bound.tolist(), "resolution": resolution}
+    write_text_atomic(out.with_suffix(".json"), json.dumps(info, indent=2) + "\n")
+    return result

@@ -1,0 +1,443 @@
+"""Evaluation of run folders: resolve a run's files into :class:`EvaluationInputs`, evaluate, and
+write ``<run>/eval*/`` — one run, several runs (mean and std per metric), or against a reference.
+
+A run folder (``pipeline/reconstruct.py``) holds ``config.yaml``, ``run.json`` (the sequence's
+absolute path, the sequence frames, the bound), ``trajectory.txt`` (TUM format, the sequence's
+timestamps), ``checkpoints/`` and, after ``nicepipe mesh`` / ``cull`` / ``baseline tsdf``,
+``mesh.ply``, ``mesh_culled.ply`` and ``baseline_tsdf_<label>.ply``. What is compared with what:
+
+- estimate: ``trajectory.txt``; the mesh of ``mesh_source``: ``slam`` (``mesh_culled.ply`` when it
+  was culled with the evaluation's protocol and is newer than ``mesh.ply``, else ``mesh.ply``) or
+  ``tsdf-<label>`` (``baseline_tsdf_<label>.ply``, the paper's TSDF-Fusion row; ``tsdf`` picks the
+  only one there is);
+- ground truth: the sequence's poses, and its ground-truth mesh: ``--gt-mesh``, else
+  ``<source>/gt_mesh.ply`` (``nicepipe synth``), else ``<source>/../<scene>_mesh.ply`` (Replica's
+  release), where ``<source>`` is the folder the sequence was ingested from;
+- or, with ``reference``, the Redwood/COLMAP reference of the sequence
+  (``references/<dataset>/<scene>/<method>/``) stands in for both. A reference lives in its own
+  world frame (Redwood: the camera of frame 0; COLMAP: its model's), so its mesh is first moved
+  into the run's frame by the rigid (``sim3``: similarity) transform that best maps the reference
+  camera centres onto the run's (Umeyama), recorded as ``reference_to_run`` in the settings.
+
+Outputs (:func:`eval_dir_name`): ``<run>/eval/`` for the SLAM mesh against ground truth,
+``<run>/eval_tsdf_<label>/`` for a TSDF baseline, a ``_<method>`` suffix against a reference; each
+with ``metrics.json``, ``trajectory.png``, ``ate_per_frame.png``, ``mesh_views.png`` and
+``report.md`` (numbers, figures, the run's ``config.yaml``). Both meshes are culled with the
+run's cameras before the 3D metrics (``tools/culling.py``).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nicepipe.atomic import write_text_atomic
+from nicepipe.errors import NicepipeError
+from nicepipe.tools.evaluation import (
+    DEFAULT_MAX_DT,
+    EvaluationInputs,
+    EvaluationOutcome,
+    EvaluationSettings,
+    evaluate_files,
+    to_jsonable,
+    write_outputs,
+)
+
+REFERENCE_METHODS = ("redwood", "colmap")
+TSDF_PREFIX = "baseline_tsdf_"
+CULLED_MESH = "mesh_culled.ply"
+CULLED_INFO = "mesh_culled.json"
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """The files of a finished run, checked to exist. ``frames`` are the sequence indices of the
+    trajectory's poses (in order); ``bound`` (3, 2) is [min, max] per axis."""
+
+    path: Path
+    sequence: Path
+    trajectory: Path
+    frames: list[int]
+    bound: np.ndarray
+    dataset: str
+    scene: str
+    meta: dict = field(repr=False)
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def config_text(self) -> str:
+        return (self.path / "config.yaml").read_text()
+
+
+def open_run_folder(run_dir: Path) -> RunFolder:
+    """Check that ``run_dir`` is a finished nicepipe run and read its ``run.json``.
+
+    Errors name the missing piece: no folder, no ``config.yaml``/``run.json`` (not a run), no
+    checkpoint (the run never reached one), no ``trajectory.txt`` (the run did not finish), a
+    sequence file that is gone.
+    """
+    from nicepipe.pipeline.checkpoint import latest_checkpoint
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise NicepipeError(f"run folder {run_dir} does not exist")
+    for name in ("config.yaml", "run.json"):
+        if not (run_dir / name).is_file():
+            raise NicepipeError(f"run folder {run_dir} has no {name}: not a nicepipe run")
+    try:
+        meta = json.loads((run_dir / "run.json").read_text())
+        sequence = Path(meta["sequence"])
+        frames = [int(i) for i in meta["frames"]]
+        bound = np.asarray(meta["bound"], dtype=np.float64).T
+    except (ValueError, KeyError, TypeError) as exc:
+        raise NicepipeError(f"{run_dir / 'run.json'} is not a valid run description ({type(exc).__name__}: {exc})") from exc
+    latest_checkpoint(run_dir)  # "run ... has no checkpoints (looked in ...)"
+    trajectory = run_dir / "trajectory.txt"
+    if not trajectory.is_file():
+        raise NicepipeError(f"run {run_dir} has no trajectory.txt: it did not finish (continue it with `nicepipe reconstruct --resume --run {run_dir.name}`)")
+    if not sequence.is_file():
+        raise NicepipeError(f"sequence file {sequence} of run {run_dir} (run.json) does not exist")
+    return RunFolder(run_dir, sequence, trajectory, frames, bound, str(meta.get("dataset", "")), str(meta.get("scene", "")), meta)
+
+
+def run_poses(run: RunFolder, *, max_dt: float = DEFAULT_MAX_DT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The run's estimate: timestamps (M,), c2w (M, 4, 4) from ``trajectory.txt``, and the sequence
+    frame (M,) of each pose — after checking that pose k carries the timestamp of the run's k-th
+    frame (a trajectory that does not belong to the sequence is an error, not a poor score)."""
+    from nicepipe.datasets.store import Sequence
+    from nicepipe.datasets.trajectory_files import read_tum_trajectory
+
+    t, c2w = read_tum_trajectory(run.trajectory)
+    if len(t) == 0 or len(t) > len(run.frames):
+        raise NicepipeError(f"{run.trajectory} has {len(t)} poses for the run's {len(run.frames)} frames (run.json)")
+    frames = np.asarray(run.frames[: len(t)], dtype=np.int64)
+    with Sequence(run.sequence) as seq:
+        if frames.max() >= len(seq):
+            raise NicepipeError(f"run {run.path} uses frame {frames.max()} but {run.sequence} has {len(seq)} frames (re-ingested?)")
+        expected = seq.timestamps[frames]
+    off = np.abs(t - expected) > max_dt
+    if off.any():
+        k = int(np.argmax(off))
+        raise NicepipeError(
+            f"mismatched timestamps: {int(off.sum())} of {len(t)} poses of {run.trajectory} do not carry the timestamps of "
+            f"the run's frames in {run.sequence} (first: pose {k} at {t[k]:.6f} s, frame {frames[k]} at {expected[k]:.6f} s; re-ingested sequence?)"
+        )
+    return t, c2w, frames
+
+
+def ground_truth_mesh_candidates(sequence: Path) -> list[Path]:
+    """Where a sequence's ground-truth mesh may lie: ``<source>/gt_mesh.ply`` (synth), then
+    Replica's ``<source>/../<scene>_mesh.ply`` (by the folder name and by the sequence's scene)."""
+    from nicepipe.datasets.store import Sequence
+
+    with Sequence(sequence) as seq:
+        source, scene = seq.source, seq.scene
+    if not source:
+        return []
+    src = Path(source)
+    out = [src / "gt_mesh.ply", src.parent / f"{src.name}_mesh.ply", src.parent / f"{scene}_mesh.ply"]
+    return list(dict.fromkeys(out))
+
+
+def find_reference(workspace: Path, dataset: str, scene: str, method: str) -> Path:
+    """The folder of a finished reference, or an error naming it and the command that makes it."""
+    from nicepipe.pipeline.workspace import references_dir
+
+    if method not in REFERENCE_METHODS:
+        raise NicepipeError(f"unknown reference {method!r}; choose one of {', '.join(REFERENCE_METHODS)}")
+    folder = references_dir(Path(workspace), dataset, scene, method)
+    make = f"make it with `nicepipe reference {method} {dataset}/{scene}`"
+    if not folder.is_dir():
+        raise NicepipeError(f"no {method} reference for {dataset}/{scene}: {folder} does not exist; {make}")
+    for name in ("trajectory.txt", "mesh.ply"):
+        if not (folder / name).is_file():
+            raise NicepipeError(f"{method} reference {folder} has no {name}; {make}")
+    return folder
+
+
+def tsdf_label(resolution: int | None = None, voxel: float | None = None) -> str:
+    """File label of a TSDF baseline: ``256``/``512`` for a grid resolution, ``<x>cm`` for a voxel size."""
+    if voxel is not None:
+        return f"{100.0 * voxel:g}cm"
+    if resolution is None:
+        raise NicepipeError("a TSDF baseline needs a resolution or a voxel size")
+    return str(int(resolution))
+
+
+def tsdf_mesh_path(run_dir: Path, label: str) -> Path:
+    return Path(run_dir) / f"{TSDF_PREFIX}{label}.ply"
+
+
+def _tsdf_labels(run_dir: Path) -> list[str]:
+    return sorted(p.stem[len(TSDF_PREFIX):] for p in Path(run_dir).glob(f"{TSDF_PREFIX}*.ply"))
+
+
+def normalise_mesh_source(run_dir: Path, mesh_source: str) -> str:
+    """``slam`` or ``tsdf-<label>``; ``tsdf`` alone becomes the run's only TSDF baseline."""
+    if mesh_source == "slam" or (mesh_source.startswith("tsdf-") and len(mesh_source) > 5):
+        return mesh_source
+    if mesh_source == "tsdf":
+        labels = _tsdf_labels(run_dir)
+        if len(labels) == 1:
+            return f"tsdf-{labels[0]}"
+        if not labels:
+            raise NicepipeError(f"run {run_dir} has no TSDF baseline ({TSDF_PREFIX}*.ply); make it with `nicepipe baseline tsdf {run_dir}`")
+        raise NicepipeError(f"run {run_dir} has several TSDF baselines ({', '.join(labels)}); choose one with --mesh-source tsdf-<label>")
+    raise NicepipeError(f"unknown mesh source {mesh_source!r}: slam, tsdf or tsdf-<label> (e.g. tsdf-256)")
+
+
+def eval_dir_name(mesh_source: str = "slam", reference: str | None = None) -> str:
+    """``eval`` (SLAM mesh, ground truth), ``eval_tsdf_<label>``, plus ``_<method>`` against a reference."""
+    name = "eval" if mesh_source == "slam" else "eval_" + mesh_source.replace("-", "_", 1)
+    return name if reference is None else f"{name}_{reference}"
+
+
+def _culled_protocol(run_dir: Path) -> str | None:
+    info = Path(run_dir) / CULLED_INFO
+    try:
+        return json.loads(info.read_text()).get("protocol")
+    except (OSError, ValueError):
+        return None
+
+
+def run_mesh(run_dir: Path, mesh_source: str, protocol: str) -> tuple[Path | None, str]:
+    """The mesh to evaluate and why it was chosen (or why there is none)."""
+    run_dir = Path(run_dir)
+    if mesh_source != "slam":
+        path = tsdf_mesh_path(run_dir, mesh_source[5:])
+        if path.is_file():
+            return path, f"TSDF-Fusion baseline {path.name}"
+        return None, f"run {run_dir} has no {path.name}; make it with `nicepipe baseline tsdf {run_dir}`"
+    mesh, culled = run_dir / "mesh.ply", run_dir / CULLED_MESH
+    if culled.is_file() and _culled_protocol(run_dir) == protocol and (not mesh.is_file() or culled.stat().st_mtime_ns >= mesh.stat().st_mtime_ns):
+        return culled, f"{CULLED_MESH} (culled with {protocol})"
+    if mesh.is_file():
+        return mesh, "mesh.ply"
+    return None, f"run {run_dir} has no mesh.ply; make it with `nicepipe mesh {run_dir}`"
+
+
+def _reference_in_run_frame(reference: Path, est_t: np.ndarray, est_c2w: np.ndarray, align: str, max_dt: float, out: Path) -> dict:
+    """Write the reference mesh moved into the run's world frame to ``out``; returns the transform."""
+    from nicepipe.datasets.trajectory_files import read_tum_trajectory
+    from nicepipe.tools.evaluation import align_trajectories
+    from nicepipe.tools.mesh_sampling import load_mesh, save_mesh
+    from nicepipe.tools.metrics import similarity_matrix
+
+    ref_t, ref_c2w = read_tum_trajectory(reference / "trajectory.txt")
+    a = align_trajectories(ref_t, ref_c2w, est_t, est_c2w, align=align, max_dt=max_dt)
+    T = similarity_matrix(a.R, a.t, a.scale)
+    mesh = load_mesh(reference / "mesh.ply")
+    mesh.apply_transform(T)
+    save_mesh(mesh, out)
+    return {"matrix": T.tolist(), "scale": float(a.scale), "associated_poses": int(len(a.est)),
+            "method": "Umeyama fit of reference camera centres onto the run's (" + ("with scale" if align == "sim3" else "rigid") + ")"}
+
+
+@dataclass
+class RunEvaluation:
+    """One evaluated run: its folder, the outcome (result dict as in ``metrics.json``) and where
+    the outputs went."""
+
+    run: RunFolder
+    outcome: EvaluationOutcome
+    out_dir: Path
+    written: list[Path]
+
+    @property
+    def result(self) -> dict:
+        return to_jsonable(self.outcome.result)
+
+
+def evaluate_run(
+    run_dir: Path,
+    settings: EvaluationSettings = EvaluationSettings(),
+    *,
+    workspace: Path | None = None,
+    mesh_source: str = "slam",
+    reference: str | None = None,
+    gt_mesh: Path | None = None,
+    gt_trajectory: Path | None = None,
+    protocol: str | None = None,
+    out_dir: Path | None = None,
+    show_progress: bool = True,
+) -> RunEvaluation:
+    """Evaluate one run folder (module docstring for what is compared) and write its eval folder.
+
+    A missing ground-truth mesh or run mesh leaves the reconstruction metrics unavailable with
+    the reason; the trajectory metrics are still computed. ``workspace`` is needed only for a
+    ``reference`` (it holds ``references/``).
+    """
+    from nicepipe.datasets.store import Sequence
+    from nicepipe.pipeline.workspace import ensure_writable_dir
+
+    run = open_run_folder(run_dir)
+    protocol = protocol or "nice-slam"
+    mesh_source = normalise_mesh_source(run.path, mesh_source)
+    est_t, est_c2w, _ = run_poses(run, max_dt=settings.max_dt)
+    with Sequence(run.sequence) as seq:
+        has_poses, dataset, scene = seq.has_poses, seq.dataset, seq.scene
+    mesh, mesh_note = run_mesh(run.path, mesh_source, protocol)
+    ground_truth: dict
+    notes: dict[str, str] = {}
+    with tempfile.TemporaryDirectory(prefix="nicepipe-eval-") as scratch:
+        if reference is not None:
+            if workspace is None:
+                raise NicepipeError("evaluation against a reference needs the workspace that holds references/")
+            folder = find_reference(Path(workspace), dataset, scene, reference)
+            gt_trajectory_path: Path | None = folder / "trajectory.txt"
+            gt_mesh_path: Path | None = None
+            ground_truth = {"kind": "reference", "method": reference, "folder": str(folder),
+                            "trajectory": str(folder / "trajectory.txt"), "mesh": str(folder / "mesh.ply")}
+            if mesh is not None:
+                gt_mesh_path = Path(scratch) / f"{reference}_mesh_in_run_frame.ply"
+                ground_truth["reference_to_run"] = _reference_in_run_frame(folder, est_t, est_c2w, settings.align, settings.max_dt, gt_mesh_path)
+        else:
+            gt_trajectory_path = Path(gt_trajectory) if gt_trajectory is not None else None
+            if gt_trajectory_path is None and not has_poses:
+                raise NicepipeError(
+                    f"sequence {run.sequence} has no ground-truth poses: evaluate run {run.path} against a reference "
+                    f"(--reference redwood|colmap, made by `nicepipe reference ...`) or give --gt-trajectory"
+                )
+            if gt_mesh is not None:
+                gt_mesh_path = Path(gt_mesh)
+            else:
+                candidates = ground_truth_mesh_candidates(run.sequence)
+                gt_mesh_path = next((p for p in candidates if p.is_file()), None)
+                if gt_mesh_path is None:
+                    looked = ", ".join(str(p) for p in candidates) or "the sequence records no source folder"
+                    notes["reconstruction"] = f"no ground-truth mesh found for {run.sequence} (looked for {looked}); give --gt-mesh"
+            ground_truth = {"kind": "ground truth", "trajectory": str(gt_trajectory_path or f"{run.sequence} (poses)"),
+                            "mesh": None if gt_mesh_path is None else str(gt_mesh_path)}
+        if mesh is None:
+            notes["reconstruction"] = mesh_note
+        inputs = EvaluationInputs(run.trajectory, gt_trajectory_path, mesh, gt_mesh_path, run.sequence, protocol)
+        outcome = evaluate_files(inputs, settings, show_progress=show_progress)
+    result = outcome.result
+    for group, reason in notes.items():
+        if group in result["unavailable"]:
+            result["unavailable"][group] = reason
+    if reference is not None:
+        result["inputs"]["gt_mesh"] = ground_truth["mesh"]
+    result["ground_truth"] = ground_truth
+    result["run"] = {
+        "folder": str(run.path), "name": run.name, "sequence": str(run.sequence), "dataset": dataset, "scene": scene,
+        "frames": len(run.frames), "mesh_source": mesh_source, "mesh": None if mesh is None else str(mesh), "mesh_choice": mesh_note,
+    }
+    out = Path(out_dir) if out_dir is not None else run.path / eval_dir_name(mesh_source, reference)
+    ensure_writable_dir(out)
+    written = write_outputs(outcome, out, title=report_title(run, mesh_source, reference))
+    write_text_atomic(out / "report.md", run_report(run, outcome, [p.name for p in written if p.suffix == ".png"], mesh_source, reference))
+    return RunEvaluation(run, outcome, out, written)
+
+
+def report_title(run: RunFolder, mesh_source: str, reference: str | None) -> str:
+    what = "NICE-SLAM mesh" if mesh_source == "slam" else f"TSDF-Fusion baseline ({mesh_source[5:]})"
+    against = "ground truth" if reference is None else f"the {reference} reference (not ground truth)"
+    return f"Evaluation of run {run.name}: {what} against {against}"
+
+
+def run_report(run: RunFolder, outcome: EvaluationOutcome, images: list[str], mesh_source: str, reference: str | None) -> str:
+    """``report.md``: the evaluation report of :func:`nicepipe.tools.report.markdown_report`, a
+    note on what stood in for ground truth, and the run's settings (``config.yaml``)."""
+    from nicepipe.tools.report import markdown_report
+
+    result = to_jsonable(outcome.result)
+    text = markdown_report(result, images, title=report_title(run, mesh_source, reference))
+    gt = result["ground_truth"]
+    lines = ["## Ground truth", ""]
+    if reference is not None:
+        lines += [
+            f"There is no ground truth here: the **{reference} reference** in `{gt['folder']}` stands in for it "
+            "(its trajectory for the ATE, its mesh for the 3D metrics). The numbers measure agreement with that "
+            "reconstruction, not accuracy; in `mesh_views.png` the right column (\"ground truth\") is the reference.",
+        ]
+        if "reference_to_run" in gt:
+            lines += ["", f"The reference mesh was moved into the run's frame first ({gt['reference_to_run']['method']}, "
+                      f"{gt['reference_to_run']['associated_poses']} poses)."]
+    else:
+        lines += [f"- trajectory: `{gt['trajectory']}`", f"- mesh: `{gt['mesh']}`" if gt["mesh"] else "- mesh: none found"]
+    r = result["run"]
+    lines += ["", "## Run", "", f"- folder: `{r['folder']}`", f"- sequence: `{r['sequence']}` ({r['dataset']}/{r['scene']}), {r['frames']} frames",
+              f"- evaluated mesh: {r['mesh_choice']}", "", "### config.yaml", "", "```yaml", run.config_text.rstrip(), "```", ""]
+    return text.rstrip() + "\n\n" + "\n".join(lines)
+
+
+def expand_run_arguments(workspace: Path, args: list[str] | tuple[str, ...]) -> list[Path]:
+    """Run folders named by ``args``: folders, run names, or glob patterns (matched against the
+    working directory and ``<workspace>/runs``); none means the most recent run."""
+    from nicepipe.pipeline.workspace import find_run, runs_dir
+
+    if not args:
+        return [find_run(Path(workspace), None)]
+    found: list[Path] = []
+    for arg in args:
+        if any(ch in arg for ch in "*?["):
+            matches = sorted({Path(p) for p in glob.glob(arg) + glob.glob(str(runs_dir(Path(workspace)) / arg)) if Path(p).is_dir()})
+            if not matches:
+                raise NicepipeError(f"no run folder matches {arg!r} (in the current folder or {runs_dir(Path(workspace))})")
+            found += matches
+        else:
+            found.append(find_run(Path(workspace), arg))
+    unique = list(dict.fromkeys(p.resolve() for p in found))
+    return unique
+
+
+def run_summary(evaluations: list[RunEvaluation]) -> dict:
+    """Per-run metrics and mean/std/count per metric over the runs (the paper averages 5 runs)."""
+    from nicepipe.tools.report import METRIC_LABELS, aggregate_runs
+
+    keys = [k for k, _ in METRIC_LABELS]
+    results = [e.result for e in evaluations]
+    return {
+        "runs": {e.run.name: {k: e.result.get(k) for k in keys} | {"eval": str(e.out_dir)} for e in evaluations},
+        "aggregate": aggregate_runs(results),
+    }
+
+
+def run_names(evaluations: list[RunEvaluation]) -> list[str]:
+    """Column names: run folder names, made unique with the parent folder when they clash."""
+    names = [e.run.name for e in evaluations]
+    if len(set(names)) < len(names):
+        names = [f"{e.run.path.parent.name}/{e.run.name}" for e in evaluations]
+    return names
+
+
+def write_summary(out_dir: Path, evaluations: list[RunEvaluation]) -> list[Path]:
+    """``summary.json`` and ``summary.md`` (the multi-run table) of several evaluated runs."""
+    from nicepipe.pipeline.workspace import ensure_writable_dir
+    from nicepipe.tools.report import multi_run_table
+
+    out_dir = ensure_writable_dir(Path(out_dir))
+    summary = run_summary(evaluations)
+    write_text_atomic(out_dir / "summary.json", json.dumps(to_jsonable(summary), indent=2) + "\n")
+    table = multi_run_table([e.result for e in evaluations], run_names(evaluations))
+    md = ["# nicepipe evaluation over runs", "", "Mean and population standard deviation per metric over the runs that have it.", "",
+          "```", table, "```", "", "## Runs", ""] + [f"- `{e.run.path}`: `{e.out_dir / 'report.md'}`" for e in evaluations] + [""]
+    write_text_atomic(out_dir / "summary.md", "\n".join(md))
+    return [out_dir / "summary.json", out_dir / "summary.md"]
+
+
+def cull_run(run_dir: Path, *, protocol: str = "nice-slam", tolerance: float | None = None, max_dt: float = DEFAULT_MAX_DT) -> dict:
+    """``nicepipe cull RUN``: ``<run>/mesh.ply`` culled with the run's own cameras (its trajectory
+    over its sequence) to ``<run>/mesh_culled.ply``, with the settings in ``mesh_culled.json`` (so
+    evaluation reuses it only under the same protocol). Returns the summary."""
+    from nicepipe.tools.culling import DEFAULT_TOLERANCE, cull_mesh_file
+
+    run = open_run_folder(run_dir)
+    run_poses(run, max_dt=max_dt)
+    mesh = run.path / "mesh.ply"
+    if not mesh.is_file():
+        raise NicepipeError(f"run {run.path} has no mesh.ply; make it with `nicepipe mesh {run.path}`")
+    summary = cull_mesh_file(mesh, run.trajectory, run.sequence, protocol=protocol, out=run.path / CULLED_MESH,
+                             tolerance=DEFAULT_TOLERANCE if tolerance is None else tolerance, max_dt=max_dt)
+    write_text_atomic(run.path / CULLED_INFO, json.dumps(to_jsonable(summary | {"mesh": str(mesh), "trajectory": str(run.trajectory),
+                                                                                "sequence": str(run.sequence)}), indent=2) + "\n")
+    return summary
