@@ -31,6 +31,8 @@ COMMANDS: dict[str, str] = {
     "reference": "nicepipe.pipeline.commands.reference:reference",
     "reconstruct": "nicepipe.pipeline.commands.reconstruct:reconstruct",
     "mesh": "nicepipe.pipeline.commands.mesh:mesh",
+    "baseline": "nicepipe.pipeline.commands.baseline:baseline",
+    "demo": "nicepipe.pipeline.commands.demo:demo",
 }
 
 
