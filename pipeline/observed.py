@@ -16,7 +16,7 @@ from nicepipe.pipeline.grids import FeatureGrid
 
 
 class ObservedSpace:
-    """A boolean per vertex of a reference grid (the mid grid), queried at the nearest vertex."""
+    """A boolean per vertex of a reference grid (the mid grid)."""
 
     def __init__(self, grid: FeatureGrid):
         self.origin = grid.origin.detach().clone()
@@ -32,13 +32,26 @@ class ObservedSpace:
         return float(self.mask.float().mean())
 
     def contains(self, points: Tensor) -> Tensor:
-        """(M, 3) -> bool (M,): the nearest vertex has been observed (points outside clamp to the border)."""
-        ijk = torch.round((points.detach() - self.origin.to(points)) / self.voxel_size).to(torch.int64)
+        """(M, 3) -> bool (M,): any of the 8 vertices of the point's cell has been observed.
+
+        Any corner, not the nearest one: a sample whose interpolated mid/fine feature already
+        carries observed information keeps the fine occupancy; only samples in cells no mapping
+        call has touched fall back to the coarse prediction (measured on a synthetic room:
+        nearest-vertex membership sent samples near the image border to the coarse level and
+        doubled the tracking error).
+        """
+        g = (points.detach() - self.origin.to(points)) / self.voxel_size
         hi = torch.tensor(self.shape, device=points.device) - 1
-        ijk = torch.minimum(ijk.clamp(min=0), hi)
+        base = torch.minimum(torch.floor(g).to(torch.int64).clamp(min=0), hi - 1)
         nx, ny, nz = self.shape
-        rows = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
-        return self.mask.to(points.device)[rows]
+        mask = self.mask.to(points.device)
+        seen = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    rows = ((base[:, 0] + dx) * ny + base[:, 1] + dy) * nz + base[:, 2] + dz
+                    seen |= mask[rows]
+        return seen
 
     def state_dict(self) -> dict:
         return {"mask": self.mask.cpu().clone()}

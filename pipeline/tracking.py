@@ -93,13 +93,17 @@ def track(
         {"params": [quat], "lr": lr * config.rotation_lr_factor},
         {"params": [trans], "lr": lr},
     ])
+    decay = config.lr_decay ** (1.0 / max(n_iters - 1, 1))
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
     field = tracking_field(scene, observed if config.coarse_prediction else None, config.use_color)
     best_loss, best = math.inf, np.array(init_c2w, dtype=np.float64)
     first_loss = math.nan
     rejected = []
+    u, v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
     for it in range(n_iters + 1):
         c2w = poses.quaternion_translation_to_matrix_torch(torch.cat([quat, trans]))
-        u, v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
+        if config.resample_pixels and it > 0:
+            u, v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
         if len(u) == 0:
             break
         rays = frame_rays(camera, frame, c2w, u, v)
@@ -122,6 +126,7 @@ def track(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        scheduler.step()
     best = poses.orthonormalize(best)
     return TrackingResult(
         best, first_loss, best_loss, n_iters, float(np.mean(rejected)) if rejected else 0.0, time.perf_counter() - start
