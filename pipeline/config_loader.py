@@ -115,6 +115,11 @@ def _convert(value: Any, tp: Any, where: str) -> Any:
             raise NicepipeError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads 5e-3 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise NicepipeError(f"{where}: expected a number, got {value!r}")
         return float(value)

@@ -30,6 +30,10 @@ def test_layers_apply_in_order(tmp_path):
     assert cfg.scene.fine_voxel == 0.08  # dataset file kept under the preset
 
 
+def test_exponent_without_dot_is_a_number():
+    assert load_run_config("replica", "s", preset="paper", overrides=["tracking.lr=5e-3"]).tracking.lr == 5e-3
+
+
 def test_inherit_from(tmp_path):
     (tmp_path / "parent.yaml").write_text("mapping: {iters: 11, pixels: 123}\n")
     (tmp_path / "child.yaml").write_text("inherit_from: parent.yaml\nmapping: {iters: 12}\n")
