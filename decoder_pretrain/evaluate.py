@@ -5,7 +5,8 @@ The fixed protocol (issue 3), seeded and the same for every weights folder:
 * Rooms: ``rooms`` procedural rooms whose seeds are never used in training
   (:func:`~nicepipe.decoder_pretrain.data.held_out_room_seeds`).
 * Test points per room: half uniform in the room bounds, half within 5 cm of the surfaces (a
-  surface sample moved by a random vector of length uniform in [0, 5 cm]); exact labels.
+  surface sample moved by a random vector of length uniform in [0, 5 cm]) and inside the bounds
+  (a run never queries outside its scene bound); exact labels.
 * Fitting: the decoders frozen, a fresh run-time grid (:class:`SceneGrids` over the room bound,
   run-time voxel sizes and initialisation: coarse/mid N(0, 0.01²), fine zero) fitted to the room's
   occupancy with Adam (lr 0.1 on the features only), 20k labelled points per iteration drawn from
@@ -88,14 +89,23 @@ class LabelledPoints:
 
 
 def labelled_points(room: Room, n: int, radius: float, rng: np.random.Generator) -> LabelledPoints:
-    """``n`` points, the first half uniform in the room bounds, the rest within ``radius`` of its surface."""
+    """``n`` points, the first half uniform in the room bounds, the rest within ``radius`` of its
+    surface and inside the bounds (the scene bound of a run: nothing outside it is ever queried,
+    and the outer faces of walls and floor lie on it)."""
     n_uni = n // 2
     lo, hi = room.bounds
     uniform = rng.uniform(lo, hi, size=(n_uni, 3))
-    surf, _ = room.sample_surface(n - n_uni, rng)
-    direction = rng.normal(size=surf.shape)
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    near = surf + direction * rng.uniform(0.0, radius, size=(len(surf), 1))
+    near_parts, have = [], 0
+    while have < n - n_uni:
+        want = int(1.5 * (n - n_uni - have)) + 16
+        surf, _ = room.sample_surface(want, rng)
+        direction = rng.normal(size=surf.shape)
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        cand = surf + direction * rng.uniform(0.0, radius, size=(len(surf), 1))
+        cand = cand[np.all((cand >= lo) & (cand <= hi), axis=1)]
+        near_parts.append(cand)
+        have += len(cand)
+    near = np.concatenate(near_parts)[: n - n_uni]
     pts = np.concatenate([uniform, near])
     occ = room.occupancy(pts)
     is_near = np.arange(n) >= n_uni
