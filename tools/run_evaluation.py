@@ -17,7 +17,7 @@ timestamps), ``checkpoints/`` and, after ``nicepipe mesh`` / ``cull`` / ``baseli
   (``references/<dataset>/<scene>/<method>/``) stands in for both. A reference lives in its own
   world frame (Redwood: the camera of frame 0; COLMAP: its model's), so its mesh is first moved
   into the run's frame by the rigid (``sim3``: similarity) transform that best maps the reference
-  camera centres onto the run's (Umeyama), recorded as ``reference_to_run`` in the settings.
+  poses onto the run's (:func:`reference_to_run_transform`), recorded as ``reference_to_run``.
 
 Outputs (:func:`eval_dir_name`): ``<run>/eval/`` for the SLAM mesh against ground truth,
 ``<run>/eval_tsdf_<label>/`` for a TSDF baseline, a ``_<method>`` suffix against a reference; each
@@ -224,21 +224,48 @@ def run_mesh(run_dir: Path, mesh_source: str, protocol: str) -> tuple[Path | Non
     return None, f"run {run_dir} has no mesh.ply; make it with `nicepipe mesh {run_dir}`"
 
 
+def reference_to_run_transform(ref_c2w: np.ndarray, est_c2w: np.ndarray, *, with_scale: bool = False) -> tuple[np.ndarray, float]:
+    """The 4x4 similarity ``T`` with ``T @ ref_c2w[i] ~ est_c2w[i]`` for associated poses (N, 4, 4).
+
+    Fitted to the full poses, not the camera centres alone: a short or straight camera path
+    leaves a rotation about its own line undetermined by the centres (Umeyama), but the camera
+    orientations fix it. Rotation: the chordal mean of ``R_est R_ref^T`` (projected onto SO(3));
+    scale (``with_scale``) and translation: least squares over the camera centres given ``R``.
+    """
+    from nicepipe.tools.metrics import similarity_matrix
+
+    ref_c2w = np.asarray(ref_c2w, dtype=np.float64)
+    est_c2w = np.asarray(est_c2w, dtype=np.float64)
+    M = np.einsum("nij,nkj->ik", est_c2w[:, :3, :3], ref_c2w[:, :3, :3])
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    c_ref, c_est = ref_c2w[:, :3, 3] @ R.T, est_c2w[:, :3, 3]
+    a, b = c_ref - c_ref.mean(axis=0), c_est - c_est.mean(axis=0)
+    s = float((a * b).sum() / (a * a).sum()) if with_scale and (a * a).sum() > 1e-12 else 1.0
+    if not s > 0:
+        raise NicepipeError(f"reference alignment: the fitted scale {s:.3g} is not positive (reference and run disagree)")
+    t = (c_est - s * c_ref).mean(axis=0)
+    return similarity_matrix(R, t, s), float(s)
+
+
 def _reference_in_run_frame(reference: Path, est_t: np.ndarray, est_c2w: np.ndarray, align: str, max_dt: float, out: Path) -> dict:
     """Write the reference mesh moved into the run's world frame to ``out``; returns the transform."""
     from nicepipe.datasets.trajectory_files import read_tum_trajectory
-    from nicepipe.tools.evaluation import align_trajectories
     from nicepipe.tools.mesh_sampling import load_mesh, save_mesh
-    from nicepipe.tools.metrics import similarity_matrix
+    from nicepipe.tools.metrics import associate_timestamps
 
     ref_t, ref_c2w = read_tum_trajectory(reference / "trajectory.txt")
-    a = align_trajectories(ref_t, ref_c2w, est_t, est_c2w, align=align, max_dt=max_dt)
-    T = similarity_matrix(a.R, a.t, a.scale)
+    i_ref, i_est = associate_timestamps(ref_t, est_t, max_dt)
+    if len(i_ref) == 0:
+        raise NicepipeError(f"no pose of the reference {reference / 'trajectory.txt'} has a run pose within {max_dt} s (mismatched timestamps?)")
+    T, s = reference_to_run_transform(ref_c2w[i_ref], est_c2w[i_est], with_scale=align == "sim3")
     mesh = load_mesh(reference / "mesh.ply")
     mesh.apply_transform(T)
     save_mesh(mesh, out)
-    return {"matrix": T.tolist(), "scale": float(a.scale), "associated_poses": int(len(a.est)),
-            "method": "Umeyama fit of reference camera centres onto the run's (" + ("with scale" if align == "sim3" else "rigid") + ")"}
+    return {"matrix": T.tolist(), "scale": s, "associated_poses": int(len(i_ref)),
+            "method": "fit of the reference poses onto the run's (rotation: chordal mean; translation: least squares"
+                      + ("; scale: least squares" if align == "sim3" else "") + ")"}
 
 
 @dataclass

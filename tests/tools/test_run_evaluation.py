@@ -1,0 +1,185 @@
+"""tools/run_evaluation.py: run folders resolved into evaluation inputs, with known answers.
+
+One tiny real run is shared (tiny_run.py); copies of it get the ground-truth trajectory and mesh
+(every metric exactly 0 / 100 %), a reference in another world frame, or broken pieces.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from tiny_run import SCENE, copy_run, ground_truth, is_png_with_content, make_exact, shared_workspace, write_reference
+
+from nicepipe.datasets.trajectory_files import read_tum_trajectory, write_tum_trajectory
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline import poses
+from nicepipe.tools.evaluation import EvaluationSettings
+from nicepipe.tools.run_evaluation import (
+    cull_run,
+    eval_dir_name,
+    evaluate_run,
+    expand_run_arguments,
+    normalise_mesh_source,
+    open_run_folder,
+    reference_to_run_transform,
+    run_mesh,
+    run_poses,
+    run_summary,
+    tsdf_label,
+)
+
+FAST = EvaluationSettings(n_samples=20_000, depth_views=3)
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory):
+    return shared_workspace(tmp_path_factory)
+
+
+@pytest.fixture
+def own_ws(ws, tmp_path):
+    """A private workspace holding a copy of the tiny run (runs/base) and the shared sequence."""
+    mine = tmp_path / "ws"
+    (mine / "runs").mkdir(parents=True)
+    shutil.copytree(ws / "runs" / "base", mine / "runs" / "base")
+    os.symlink(ws / "sequences", mine / "sequences")
+    return mine
+
+
+def test_open_run_folder_reads_the_run(ws):
+    run = open_run_folder(ws / "runs" / "base")
+    assert run.name == "base" and run.sequence.is_file() and run.frames == list(range(20))
+    assert run.bound.shape == (3, 2) and (run.bound[:, 1] > run.bound[:, 0]).all()
+    t, c2w, frames = run_poses(run)
+    assert c2w.shape == (20, 4, 4) and np.array_equal(frames, np.arange(20))
+    assert np.allclose(t, ground_truth(ws)[0], atol=1e-6)
+    assert "preset: test" in run.config_text
+
+
+def test_exact_run_scores_zero_and_writes_every_output(own_ws):
+    run = make_exact(own_ws / "runs" / "base", own_ws)
+    ev = evaluate_run(run, FAST, workspace=own_ws)
+    r = ev.result
+    assert ev.out_dir == run / "eval"
+    assert r["ate_rmse_cm"] < 1e-4 and r["accuracy_cm"] == 0.0 and r["completion_cm"] == 0.0
+    assert r["completion_ratio_pct"] == 100.0 and r["depth_l1_cm"] == pytest.approx(0.0, abs=1e-6)
+    assert r["unavailable"] == {} and r["ground_truth"]["kind"] == "ground truth"
+    assert r["ground_truth"]["mesh"].endswith(f"{SCENE}/gt_mesh.ply") and r["run"]["mesh_choice"] == "mesh.ply"
+    for name in ("trajectory.png", "ate_per_frame.png", "mesh_views.png"):
+        assert is_png_with_content(run / "eval" / name), name
+    saved = json.loads((run / "eval" / "metrics.json").read_text())
+    assert saved["accuracy_cm"] == 0.0 and saved["settings"]["culling"]["protocol"] == "nice-slam"
+    report = (run / "eval" / "report.md").read_text()
+    assert "Accuracy (cm)" in report and "![mesh_views](mesh_views.png)" in report
+    assert "### config.yaml" in report and "preset: test" in report and "against ground truth" in report
+
+
+def test_culled_mesh_is_used_only_when_current_and_of_the_same_protocol(own_ws):
+    run = make_exact(own_ws / "runs" / "base", own_ws)
+    summary = cull_run(run)
+    assert (run / "mesh_culled.ply").is_file() and 0 < summary["faces_out"] < summary["faces_in"]
+    assert json.loads((run / "mesh_culled.json").read_text())["protocol"] == "nice-slam"
+    assert run_mesh(run, "slam", "nice-slam")[0] == run / "mesh_culled.ply"
+    assert run_mesh(run, "slam", "co-slam")[0] == run / "mesh.ply"
+    later = (run / "mesh_culled.ply").stat().st_mtime_ns + 10**9
+    os.utime(run / "mesh.ply", ns=(later, later))  # mesh.ply re-extracted after culling
+    assert run_mesh(run, "slam", "nice-slam")[0] == run / "mesh.ply"
+    (run / "mesh.ply").unlink()
+    (run / "mesh_culled.ply").unlink()
+    path, reason = run_mesh(run, "slam", "nice-slam")
+    assert path is None and "nicepipe mesh" in reason
+
+
+def test_reference_in_another_frame_is_moved_into_the_run_frame(own_ws):
+    run = make_exact(own_ws / "runs" / "base", own_ws)
+    T = poses.look_at([1.0, -2.0, 0.5], [0.0, 1.0, 2.0])  # any rigid transform
+    folder = write_reference(own_ws, "redwood", T)
+    ev = evaluate_run(run, FAST, workspace=own_ws, reference="redwood")
+    r = ev.result
+    assert ev.out_dir == run / "eval_redwood"
+    assert np.allclose(r["ground_truth"]["reference_to_run"]["matrix"], T, atol=1e-6)
+    assert r["ate_rmse_cm"] < 1e-4 and r["accuracy_cm"] < 1e-3 and r["completion_ratio_pct"] == 100.0
+    assert r["inputs"]["gt_trajectory"] == str(folder / "trajectory.txt") and r["inputs"]["gt_mesh"] == str(folder / "mesh.ply")
+    report = (ev.out_dir / "report.md").read_text()
+    assert "redwood reference (not ground truth)" in report and "There is no ground truth here" in report
+
+
+def test_reference_to_run_transform_with_scale():
+    est = np.stack([poses.look_at([0.1 * k, 0.0, 0.0], [3.0, 1.0, 0.1 * k]) for k in range(8)])  # a straight path
+    S = poses.look_at([0.3, 0.2, -1.0], [1.0, 0.0, 0.0])
+    S[:3, :3] *= 0.5
+    ref = np.linalg.inv(S)[None] @ est
+    ref[:, :3, :3] /= np.cbrt(np.linalg.det(ref[:, :3, :3]))[:, None, None]  # camera rotations stay rotations
+    T, s = reference_to_run_transform(ref, est, with_scale=True)
+    assert s == pytest.approx(0.5) and np.allclose(T, S, atol=1e-9)
+    T, s = reference_to_run_transform(ref, est)
+    assert s == 1.0 and np.allclose(T[:3, :3], S[:3, :3] / 0.5, atol=1e-9)
+
+
+def test_missing_reference_names_folder_and_command(own_ws):
+    with pytest.raises(NicepipeError, match=rf"no colmap reference for replica/{SCENE}: .*references/replica/{SCENE}/colmap does not exist; "
+                                            rf"make it with `nicepipe reference colmap replica/{SCENE}`"):
+        evaluate_run(own_ws / "runs" / "base", FAST, workspace=own_ws, reference="colmap")
+
+
+def test_bad_runs_give_clear_errors(own_ws):
+    base = own_ws / "runs" / "base"
+    no_ckpt = copy_run(own_ws, "no_ckpt")
+    shutil.rmtree(no_ckpt / "checkpoints")
+    with pytest.raises(NicepipeError, match="has no checkpoints"):
+        open_run_folder(no_ckpt)
+    unfinished = copy_run(own_ws, "unfinished")
+    (unfinished / "trajectory.txt").unlink()
+    with pytest.raises(NicepipeError, match="has no trajectory.txt: it did not finish"):
+        evaluate_run(unfinished, FAST)
+    late = copy_run(own_ws, "late")
+    t, c2w = read_tum_trajectory(base / "trajectory.txt")
+    write_tum_trajectory(late / "trajectory.txt", t + 100.0, c2w)
+    with pytest.raises(NicepipeError, match="mismatched timestamps: 20 of 20 poses"):
+        evaluate_run(late, FAST)
+    with pytest.raises(NicepipeError, match="not a nicepipe run"):
+        open_run_folder(own_ws / "runs")
+
+
+def test_missing_ground_truth_mesh_keeps_trajectory_metrics(own_ws, tmp_path):
+    run = make_exact(own_ws / "runs" / "base", own_ws)
+    ev = evaluate_run(run, FAST, gt_mesh=tmp_path / "absent.ply")
+    r = ev.result
+    assert r["ate_rmse_cm"] < 1e-4 and r["accuracy_cm"] is None and r["depth_l1_cm"] is None
+    assert "absent.ply does not exist" in r["unavailable"]["reconstruction"]
+    assert (ev.out_dir / "trajectory.png").is_file() and not (ev.out_dir / "mesh_views.png").exists()
+
+
+def test_run_arguments_and_summary(own_ws):
+    base = make_exact(own_ws / "runs" / "base", own_ws)
+    t, c2w, _ = ground_truth(own_ws)
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        run = copy_run(own_ws, f"rep-{k}")
+        noisy = c2w.copy()
+        noisy[:, :3, 3] += rng.normal(scale=0.01 * (k + 1), size=(len(c2w), 3))
+        write_tum_trajectory(run / "trajectory.txt", t, noisy)
+    found = expand_run_arguments(own_ws, ["rep-*", "rep-0", str(base)])
+    assert [p.name for p in found] == ["rep-0", "rep-1", "base"]
+    assert expand_run_arguments(own_ws, [])[0].parent == (own_ws / "runs").resolve()
+    with pytest.raises(NicepipeError, match=r"no run folder matches 'nothing-\*'"):
+        expand_run_arguments(own_ws, ["nothing-*"])
+    evs = [evaluate_run(p, EvaluationSettings(n_samples=2000, depth_views=0), show_progress=False) for p in found[:2]]
+    summary = run_summary(evs)
+    ates = [e.result["ate_rmse_cm"] for e in evs]
+    assert ates[1] > ates[0] > 0.5
+    agg = summary["aggregate"]["ate_rmse_cm"]
+    assert agg["mean"] == pytest.approx(np.mean(ates)) and agg["std"] == pytest.approx(np.std(ates)) and agg["n"] == 2
+    assert set(summary["runs"]) == {"rep-0", "rep-1"}
+
+
+def test_mesh_source_names():
+    assert tsdf_label(resolution=256) == "256" and tsdf_label(voxel=0.015) == "1.5cm"
+    assert eval_dir_name() == "eval" and eval_dir_name("tsdf-256") == "eval_tsdf_256"
+    assert eval_dir_name("tsdf-2cm", "colmap") == "eval_tsdf_2cm_colmap" and eval_dir_name("slam", "redwood") == "eval_redwood"
+    with pytest.raises(NicepipeError, match="unknown mesh source"):
+        normalise_mesh_source(".", "marching")
