@@ -52,7 +52,9 @@ def tsdf_baseline(
     """Fuse the run's frames with its estimated poses (``trajectory.txt``) and write the mesh.
 
     ``voxel`` (metres) wins over ``resolution`` (voxels along the longest side of the run's
-    bound, ``run.json``). ``depth_max`` defaults to :class:`~nicepipe.tools.tsdf.TSDFSettings`'.
+    bound, ``run.json``). ``depth_max`` defaults to the diagonal of the bound: NICE-SLAM maps with
+    every valid depth inside its bound, so the baseline fuses the same measurements (a 3 m cap,
+    usual against Kinect noise, would drop the far walls of a Replica room that the SLAM map has).
     """
     from nicepipe.datasets.store import Sequence
     from nicepipe.o3d import open3d
@@ -67,8 +69,9 @@ def tsdf_baseline(
         voxel, label = voxel_size_for_resolution(int(resolution), run.bound), tsdf_label(resolution=resolution)
     else:
         raise NicepipeError("TSDF baseline: give a resolution (e.g. 256) or a voxel size")
-    extra = {} if depth_max is None else {"depth_max": float(depth_max)}
-    settings = TSDFSettings(voxel_size=float(voxel), trunc_voxels=float(trunc_voxels), **extra)
+    if depth_max is None:
+        depth_max = float(np.linalg.norm(run.bound[:, 1] - run.bound[:, 0]))
+    settings = TSDFSettings(voxel_size=float(voxel), trunc_voxels=float(trunc_voxels), depth_max=float(depth_max))
     with Sequence(run.sequence) as seq:
         poses = np.full((len(seq), 4, 4), np.nan)
         poses[frames] = c2w

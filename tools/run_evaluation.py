@@ -23,7 +23,8 @@ Outputs (:func:`eval_dir_name`): ``<run>/eval/`` for the SLAM mesh against groun
 ``<run>/eval_tsdf_<label>/`` for a TSDF baseline, a ``_<method>`` suffix against a reference; each
 with ``metrics.json``, ``trajectory.png``, ``ate_per_frame.png``, ``mesh_views.png`` and
 ``report.md`` (numbers, figures, the run's ``config.yaml``). Both meshes are culled with the
-run's cameras before the 3D metrics (``tools/culling.py``).
+run's cameras before the 3D metrics (``tools/culling.py``); a ground truth with faces longer than
+5 cm (either mesh) is subdivided first (:func:`densify_for_culling`).
 """
 
 from __future__ import annotations
@@ -268,6 +269,31 @@ def _reference_in_run_frame(reference: Path, est_t: np.ndarray, est_c2w: np.ndar
                       + ("; scale: least squares" if align == "sim3" else "") + ")"}
 
 
+CULLING_MAX_EDGE = 0.05  # metres
+
+
+def densify_for_culling(mesh_path: Path, out: Path, max_edge: float = CULLING_MAX_EDGE) -> bool:
+    """Write ``mesh_path`` subdivided until no edge exceeds ``max_edge`` to ``out``; False (and
+    nothing written) when it is fine already.
+
+    Culling keeps a face when one of its vertices is seen (``tools/culling.py``, as NICE-SLAM's
+    evaluation does on Replica's dense meshes). Synthetic ground-truth meshes model a wall as two
+    triangles, which that rule keeps or drops whole; subdividing first makes the culled ground
+    truth follow the frusta to ``max_edge``. The geometry is unchanged (midpoint subdivision).
+    """
+    import trimesh
+
+    from nicepipe.tools.mesh_sampling import load_mesh, save_mesh
+
+    mesh = load_mesh(mesh_path)
+    edges = np.linalg.norm(np.diff(mesh.vertices[mesh.faces[:, [0, 1, 2, 0]]], axis=1), axis=2)
+    if edges.max() <= max_edge:
+        return False
+    vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge, max_iter=20)
+    save_mesh(trimesh.Trimesh(vertices, faces, process=False), out)
+    return True
+
+
 @dataclass
 class RunEvaluation:
     """One evaluated run: its folder, the outcome (result dict as in ``metrics.json``) and where
@@ -295,12 +321,13 @@ def evaluate_run(
     protocol: str | None = None,
     out_dir: Path | None = None,
     show_progress: bool = True,
+    culling_max_edge: float = CULLING_MAX_EDGE,
 ) -> RunEvaluation:
     """Evaluate one run folder (module docstring for what is compared) and write its eval folder.
 
     A missing ground-truth mesh or run mesh leaves the reconstruction metrics unavailable with
     the reason; the trajectory metrics are still computed. ``workspace`` is needed only for a
-    ``reference`` (it holds ``references/``).
+    ``reference`` (it holds ``references/``). ``culling_max_edge``: see :func:`densify_for_culling`.
     """
     from nicepipe.datasets.store import Sequence
     from nicepipe.pipeline.workspace import ensure_writable_dir
@@ -312,6 +339,7 @@ def evaluate_run(
     with Sequence(run.sequence) as seq:
         has_poses, dataset, scene = seq.has_poses, seq.dataset, seq.scene
     mesh, mesh_note = run_mesh(run.path, mesh_source, protocol)
+    mesh_file = mesh
     ground_truth: dict
     notes: dict[str, str] = {}
     with tempfile.TemporaryDirectory(prefix="nicepipe-eval-") as scratch:
@@ -345,18 +373,31 @@ def evaluate_run(
                             "mesh": None if gt_mesh_path is None else str(gt_mesh_path)}
         if mesh is None:
             notes["reconstruction"] = mesh_note
+        elif gt_mesh_path is not None and gt_mesh_path.is_file():
+            # the same rule on both sides, so both cover the same seen space
+            subdivided = []
+            for side, path in (("ground truth", gt_mesh_path), ("reconstruction", mesh)):
+                dense = Path(scratch) / f"dense_{len(subdivided)}_{path.name}"
+                if densify_for_culling(path, dense, culling_max_edge):
+                    subdivided.append(side)
+                    gt_mesh_path, mesh = (dense, mesh) if side == "ground truth" else (gt_mesh_path, dense)
+            if subdivided:
+                ground_truth["subdivided_for_culling"] = {"meshes": subdivided, "max_edge_m": culling_max_edge,
+                                                          "why": "faces are culled by their vertices"}
         inputs = EvaluationInputs(run.trajectory, gt_trajectory_path, mesh, gt_mesh_path, run.sequence, protocol)
         outcome = evaluate_files(inputs, settings, show_progress=show_progress)
     result = outcome.result
     for group, reason in notes.items():
         if group in result["unavailable"]:
             result["unavailable"][group] = reason
-    if reference is not None:
+    if result["inputs"]["gt_mesh"] is not None:  # the files given, not the aligned/subdivided scratch copies
         result["inputs"]["gt_mesh"] = ground_truth["mesh"]
+    if result["inputs"]["mesh"] is not None:
+        result["inputs"]["mesh"] = str(mesh_file)
     result["ground_truth"] = ground_truth
     result["run"] = {
         "folder": str(run.path), "name": run.name, "sequence": str(run.sequence), "dataset": dataset, "scene": scene,
-        "frames": len(run.frames), "mesh_source": mesh_source, "mesh": None if mesh is None else str(mesh), "mesh_choice": mesh_note,
+        "frames": len(run.frames), "mesh_source": mesh_source, "mesh": None if mesh_file is None else str(mesh_file), "mesh_choice": mesh_note,
     }
     out = Path(out_dir) if out_dir is not None else run.path / eval_dir_name(mesh_source, reference)
     ensure_writable_dir(out)

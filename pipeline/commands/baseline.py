@@ -25,7 +25,7 @@ def baseline() -> None:
               help="Voxels along the longest side of the run's bound (the paper: 256 and 512).")
 @click.option("--voxel", type=float, default=None, help="Voxel size in metres (instead of --resolution).")
 @click.option("--trunc-voxels", type=float, default=4.0, show_default=True, help="Truncation distance in voxels.")
-@click.option("--depth-max", type=float, default=None, help="Ignore depth beyond this (m; default 3).")
+@click.option("--depth-max", type=float, default=None, help="Ignore depth beyond this (m; default: the diagonal of the run's bound, i.e. all depth the SLAM run used).")
 @click.option("--no-evaluate", is_flag=True, help="Only write the mesh; do not evaluate it.")
 @click.option("--protocol", type=click.Choice(["nice-slam", "co-slam"]), default="nice-slam", show_default=True, help="Culling protocol of the evaluation.")
 @click.option("--samples", type=click.IntRange(min=1), default=200_000, show_default=True, help="Surface samples per mesh.")
