@@ -24,7 +24,7 @@ Outputs (:func:`eval_dir_name`): ``<run>/eval/`` for the SLAM mesh against groun
 with ``metrics.json``, ``trajectory.png``, ``ate_per_frame.png``, ``mesh_views.png`` and
 ``report.md`` (numbers, figures, the run's ``config.yaml``). Both meshes are culled with the
 run's cameras before the 3D metrics (``tools/culling.py``); a ground truth with faces longer than
-5 cm (either mesh) is subdivided first (:func:`densify_for_culling`).
+10 cm (either mesh) is subdivided first (:func:`densify_for_culling`).
 """
 
 from __future__ import annotations
@@ -269,12 +269,14 @@ def _reference_in_run_frame(reference: Path, est_t: np.ndarray, est_c2w: np.ndar
                       + ("; scale: least squares" if align == "sim3" else "") + ")"}
 
 
-CULLING_MAX_EDGE = 0.05  # metres
+CULLING_MAX_EDGE = 0.1  # metres: the culled border follows the frusta to within this
+_DENSE_CACHE: dict[tuple, Path] = {}
 
 
 def densify_for_culling(mesh_path: Path, out: Path, max_edge: float = CULLING_MAX_EDGE) -> bool:
     """Write ``mesh_path`` subdivided until no edge exceeds ``max_edge`` to ``out``; False (and
-    nothing written) when it is fine already.
+    nothing written) when it is fine already. Results are remembered for the process (several
+    runs of one sequence share a ground truth).
 
     Culling keeps a face when one of its vertices is seen (``tools/culling.py``, as NICE-SLAM's
     evaluation does on Replica's dense meshes). Synthetic ground-truth meshes model a wall as two
@@ -285,12 +287,27 @@ def densify_for_culling(mesh_path: Path, out: Path, max_edge: float = CULLING_MA
 
     from nicepipe.tools.mesh_sampling import load_mesh, save_mesh
 
+    import shutil
+
+    stat = Path(mesh_path).stat()
+    key = (str(Path(mesh_path).resolve()), stat.st_mtime_ns, stat.st_size, float(max_edge))
+    cached = _DENSE_CACHE.get(key)
+    if cached is not None and cached.is_file():
+        shutil.copyfile(cached, out)
+        return True
     mesh = load_mesh(mesh_path)
     edges = np.linalg.norm(np.diff(mesh.vertices[mesh.faces[:, [0, 1, 2, 0]]], axis=1), axis=2)
     if edges.max() <= max_edge:
         return False
     vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge, max_iter=20)
     save_mesh(trimesh.Trimesh(vertices, faces, process=False), out)
+    import atexit
+
+    folder = tempfile.mkdtemp(prefix="nicepipe-dense-")
+    atexit.register(shutil.rmtree, folder, True)
+    keep = Path(folder) / "dense.ply"
+    shutil.copyfile(out, keep)
+    _DENSE_CACHE[key] = keep
     return True
 
 

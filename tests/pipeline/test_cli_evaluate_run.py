@@ -1,0 +1,167 @@
+"""``nicepipe evaluate RUN`` / ``cull RUN``: run folders, several runs, references, bad input.
+
+Uses the session's tiny real run (tests/tools/tiny_run.py); SLAM accuracy is never asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+from tiny_run import SCENE, copy_run, ground_truth, is_png_with_content, make_exact, shared_workspace, write_reference  # noqa: E402
+
+from nicepipe.datasets.ingest import ingest  # noqa: E402
+from nicepipe.datasets.trajectory_files import read_tum_trajectory, write_tum_trajectory  # noqa: E402
+from nicepipe.pipeline import poses  # noqa: E402
+
+LIGHT = ["--samples", 5000, "--depth-views", 2]
+
+
+def last_json(stdout: str) -> dict:
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+    return shared_workspace(tmp_path_factory)
+
+
+@pytest.fixture
+def ws(shared, tmp_path):
+    """A private workspace: a copy of the tiny run, the shared sequence and raw folder linked."""
+    mine = tmp_path / "own_ws"
+    (mine / "runs").mkdir(parents=True)
+    shutil.copytree(shared / "runs" / "base", mine / "runs" / "base")
+    os.symlink(shared / "sequences", mine / "sequences")
+    return mine
+
+
+def test_evaluate_run_writes_eval_folder(nicepipe, ws):
+    r = nicepipe("evaluate", "base", *LIGHT, "--json", ws=ws)
+    assert r.exit_code == 0, r
+    metrics = last_json(r.stdout)
+    assert metrics["ate_rmse_cm"] is not None and metrics["accuracy_cm"] is not None and metrics["depth_l1_cm"] is not None
+    assert metrics["run"]["name"] == "base" and metrics["run"]["mesh_choice"] == "mesh.ply"
+    assert "ATE RMSE (cm)" in r.stdout and "report: " in r.stdout
+    out = ws / "runs" / "base" / "eval"
+    for name in ("trajectory.png", "ate_per_frame.png", "mesh_views.png"):
+        assert is_png_with_content(out / name), name
+    assert json.loads((out / "metrics.json").read_text())["settings"]["reconstruction"]["n_samples"] == 5000
+    assert "preset: test" in (out / "report.md").read_text()
+    # no RUN: the latest run
+    r = nicepipe("evaluate", "--samples", 2000, "--depth-views", 0, "--out", ws / "elsewhere", ws=ws)
+    assert r.exit_code == 0, r
+    assert (ws / "elsewhere" / "metrics.json").is_file()
+
+
+def test_cull_run_then_evaluate_uses_the_culled_mesh(nicepipe, ws):
+    r = nicepipe("cull", ws=ws)
+    assert r.exit_code == 0, r
+    run = ws / "runs" / "base"
+    assert "written to" in r.stdout and (run / "mesh_culled.ply").is_file()
+    assert json.loads((run / "mesh_culled.json").read_text())["protocol"] == "nice-slam"
+    r = nicepipe("evaluate", "base", "--samples", 2000, "--depth-views", 0, "--json", ws=ws)
+    assert r.exit_code == 0, r
+    assert last_json(r.stdout)["run"]["mesh"] == str(run / "mesh_culled.ply")
+    r = nicepipe("cull", run / "mesh.ply", ws=ws)
+    assert r.exit_code == 1 and "needs --trajectory and --sequence" in r.stderr
+    r = nicepipe("cull", "nosuchrun", ws=ws)
+    assert r.exit_code == 1 and "no run 'nosuchrun'" in r.stderr
+
+
+def test_several_runs_mean_and_std(nicepipe, ws):
+    t, c2w, _ = ground_truth(ws)
+    rng = np.random.default_rng(1)
+    for k in range(3):
+        run = copy_run(ws, f"rep{k}")
+        noisy = c2w.copy()
+        noisy[:, :3, 3] += rng.normal(scale=0.005 * (k + 1), size=(len(c2w), 3))
+        write_tum_trajectory(run / "trajectory.txt", t, noisy)
+    r = nicepipe("evaluate", "rep*", "--samples", 2000, "--depth-views", 0, "--out", ws / "summary", "--json", ws=ws)
+    assert r.exit_code == 0, r
+    header = next(line for line in r.stdout.splitlines() if line.startswith("metric"))
+    assert header.split() == ["metric", "rep0", "rep1", "rep2", "mean", "std"]
+    summary = last_json(r.stdout)
+    per_run = [json.loads((ws / "runs" / f"rep{k}" / "eval" / "metrics.json").read_text())["ate_rmse_cm"] for k in range(3)]
+    assert [summary["runs"][f"rep{k}"]["ate_rmse_cm"] for k in range(3)] == pytest.approx(per_run)
+    agg = summary["aggregate"]["ate_rmse_cm"]
+    assert agg["mean"] == pytest.approx(np.mean(per_run)) and agg["std"] == pytest.approx(np.std(per_run)) and agg["n"] == 3
+    row = next(line for line in r.stdout.splitlines() if line.startswith("ATE RMSE (cm)"))
+    assert row.split()[-2:] == [f"{np.mean(per_run):.3f}", f"{np.std(per_run):.3f}"]
+    assert json.loads((ws / "summary" / "summary.json").read_text())["aggregate"]["ate_rmse_cm"]["n"] == 3
+    assert "rep1" in (ws / "summary" / "summary.md").read_text()
+
+
+def test_evaluate_against_reference(nicepipe, ws):
+    r = nicepipe("evaluate", "base", "--reference", "redwood", *LIGHT, ws=ws)
+    folder = ws / "references" / "replica" / SCENE / "redwood"
+    assert r.exit_code == 1
+    assert f"no redwood reference for replica/{SCENE}: {folder} does not exist" in r.stderr
+    assert f"nicepipe reference redwood replica/{SCENE}" in r.stderr
+    run = make_exact(ws / "runs" / "base", ws)
+    write_reference(ws, "redwood", poses.look_at([0.5, 0.2, 1.0], [2.0, -1.0, 0.0]))
+    r = nicepipe("evaluate", "base", "--reference", "redwood", "--samples", 20000, "--depth-views", 2, "--json", ws=ws)
+    assert r.exit_code == 0, r
+    metrics = last_json(r.stdout)
+    assert metrics["ground_truth"]["kind"] == "reference" and metrics["ate_rmse_cm"] < 1e-4
+    assert metrics["completion_ratio_pct"] > 90.0
+    report = (run / "eval_redwood" / "report.md").read_text()
+    assert "against the redwood reference (not ground truth)" in report and "There is no ground truth here" in report
+    assert not (run / "eval").exists()  # the ground-truth evaluation is not overwritten
+
+
+def test_run_without_checkpoints(nicepipe, ws):
+    run = copy_run(ws, "broken")
+    shutil.rmtree(run / "checkpoints")
+    r = nicepipe("evaluate", "broken", ws=ws)
+    assert r.exit_code == 1 and f"run {run} has no checkpoints" in r.stderr
+    assert not (run / "eval").exists()
+    r = nicepipe("baseline", "tsdf", "broken", ws=ws)
+    assert r.exit_code == 1 and "has no checkpoints" in r.stderr
+
+
+def test_missing_ground_truth_mesh_reports_reconstruction_unavailable(nicepipe, ws, shared, tmp_path):
+    raw = tmp_path / "raw_without_gt" / SCENE
+    shutil.copytree(shared / "raw" / "replica" / SCENE, raw, ignore=shutil.ignore_patterns("gt_mesh.ply"))
+    ws2 = tmp_path / "ws2"
+    seq = ingest("replica", SCENE, workspace=ws2, src=raw)
+    run = copy_run(ws, "nogt")
+    meta = json.loads((run / "run.json").read_text())
+    meta["sequence"] = str(seq)
+    (run / "run.json").write_text(json.dumps(meta))
+    r = nicepipe("evaluate", run, *LIGHT, "--json", ws=ws)
+    assert r.exit_code == 0, r
+    metrics = last_json(r.stdout)
+    assert metrics["ate_rmse_cm"] is not None and metrics["accuracy_cm"] is None and metrics["completion_ratio_pct"] is None
+    reason = metrics["unavailable"]["reconstruction"]
+    assert reason.startswith(f"no ground-truth mesh found for {seq}") and str(raw / "gt_mesh.ply") in reason and "--gt-mesh" in reason
+    assert "reconstruction metrics unavailable" in r.stderr
+    assert (run / "eval" / "trajectory.png").is_file() and not (run / "eval" / "mesh_views.png").exists()
+
+
+def test_mismatched_timestamps(nicepipe, ws):
+    run = copy_run(ws, "shifted")
+    t, c2w = read_tum_trajectory(run / "trajectory.txt")
+    write_tum_trajectory(run / "trajectory.txt", t + 0.5, c2w)
+    r = nicepipe("evaluate", "shifted", ws=ws)
+    assert r.exit_code == 1 and "mismatched timestamps: 20 of 20 poses" in r.stderr and "trajectory.txt" in r.stderr
+    r = nicepipe("cull", "shifted", ws=ws)
+    assert r.exit_code == 1 and "mismatched timestamps" in r.stderr and not (run / "mesh_culled.ply").exists()
+
+
+def test_mode_conflicts(nicepipe, ws, workspace):
+    r = nicepipe("evaluate", "base", "--trajectory", ws / "runs" / "base" / "trajectory.txt", ws=ws)
+    assert r.exit_code == 1 and "not both" in r.stderr
+    r = nicepipe("evaluate", "base", "--sequence", "x.h5", ws=ws)
+    assert r.exit_code == 1 and "a run knows its sequence" in r.stderr
+    r = nicepipe("evaluate", "base", "--mesh-source", "tsdf", ws=ws)
+    assert r.exit_code == 1 and "has no TSDF baseline" in r.stderr and "nicepipe baseline tsdf" in r.stderr
+    r = nicepipe("evaluate")  # an empty workspace
+    assert r.exit_code == 1 and "nothing to evaluate" in r.stderr
