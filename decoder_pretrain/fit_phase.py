@@ -23,6 +23,7 @@ a resumed run equals an uninterrupted one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,6 +54,8 @@ class FitPhaseSettings:
     """Adam learning rate of the decoder."""
     grid_life: int = 200
     """A slot's grid is re-initialised over a new crop after this many of its updates."""
+    final_lr_fraction: float = 0.05
+    """The decoder learning rate decays (cosine) to this fraction of ``decoder_lr`` over the phase."""
     mid_warmup: int = 50
     """Fine level: mid-only updates of a new slot before the fine grid and decoder join."""
     near_radius: float = 0.05
@@ -138,6 +141,12 @@ class FitPhase:
         idx = torch.randint(0, slot.points.shape[0], (s.batch,), generator=gen).to(self.device)
         points, labels = slot.points[idx], slot.labels[idx]
         warm = self.level == "fine" and slot.age < s.mid_warmup
+        if self.level == "fine" and slot.age == s.mid_warmup:
+            # mid + fine start with a fresh optimiser, as run-time mapping and `decoders eval` do
+            slot.optimizer = torch.optim.Adam([g.features for g in slot.grids.values()], lr=s.grid_lr)
+        t = step / max(1, s.steps - 1)
+        for group in self.optimizer.param_groups:
+            group["lr"] = s.decoder_lr * (s.final_lr_fraction + (1 - s.final_lr_fraction) * 0.5 * (1 + math.cos(math.pi * t)))
         loss = loss_fn(self.logits(slot, points, with_fine=not warm), labels)
         out = {"bce": float(loss.detach())}
         train_decoder = not warm

@@ -106,12 +106,12 @@ def default_levels() -> dict[str, LevelSettings]:
     About 25-30 minutes for all three levels on the shared 2-core machine."""
     return {
         "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=200, batch=8,
-                                fit=FitPhaseSettings(steps=1000, slots=4, batch=10_000)),
+                                fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=400, decoder_lr=2e-3)),
         "middle": LevelSettings(0.32, (16, 16, 12), 2, iterations=400, batch=4,
-                                fit=FitPhaseSettings(steps=4000, slots=16, batch=10_000, grid_life=400, decoder_lr=2e-3)),
+                                fit=FitPhaseSettings(steps=5000, slots=16, batch=10_000, grid_life=400, decoder_lr=2e-3)),
         # 2.56 m x 2.56 m x 3.2 m: exactly 8 x 8 x 10 mid voxels, so the mid grid of a crop aligns
         "fine": LevelSettings(0.16, (17, 17, 21), 2, iterations=300, batch=4, reg_weight=100.0,
-                              fit=FitPhaseSettings(steps=2500, slots=8, batch=10_000, grid_life=500, mid_warmup=150,
+                              fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=600, mid_warmup=300,
                                                    decoder_lr=2e-3)),
     }
 
