@@ -45,9 +45,10 @@ class DemoSettings:
     """extra ``key=value`` config overrides of the run (e.g. ``decoders=random``)"""
 
 
-# 50 frames at the cpu preset: ~5 min of SLAM here; full evaluation (200k samples, 1000 views).
-FULL = DemoSettings(frames=50, size=(320, 240), preset="cpu", mesh_resolution=192, evaluation=EvaluationSettings())
-# 10 frames at the test preset: ~45 s of SLAM here; a lighter evaluation (50k samples, 50 views).
+# 30 frames at the cpu preset: ~7 min of SLAM on the loaded 2-core machine (the first mapping
+# call, 300 iterations, alone ~3 min); the paper's evaluation (200k samples, 1000 views, ~1 min each).
+FULL = DemoSettings(frames=30, size=(320, 240), preset="cpu", mesh_resolution=128, evaluation=EvaluationSettings())
+# 10 frames at the test preset: ~70 s of SLAM here; a lighter evaluation (50k samples, 50 views).
 FAST = DemoSettings(frames=10, size=(160, 120), preset="test", mesh_resolution=96,
                     evaluation=EvaluationSettings(n_samples=50_000, depth_views=50))
 

@@ -349,6 +349,8 @@ def evaluate_run(
     from nicepipe.datasets.store import Sequence
     from nicepipe.pipeline.workspace import ensure_writable_dir
 
+    if reference is not None and (gt_mesh is not None or gt_trajectory is not None):
+        raise NicepipeError(f"--reference {reference} replaces the ground truth: do not combine it with --gt-mesh or --gt-trajectory")
     run = open_run_folder(run_dir)
     protocol = protocol or "nice-slam"
     mesh_source = normalise_mesh_source(run.path, mesh_source)

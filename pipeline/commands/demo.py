@@ -7,7 +7,7 @@ import click
 
 
 @click.command()
-@click.option("--frames", type=int, default=None, help="Frames of the synthetic sequence (default 50; --fast: 10).")
+@click.option("--frames", type=int, default=None, help="Frames of the synthetic sequence (default 30; --fast: 10).")
 @click.option("--fast", is_flag=True, help="A first look in about 2 minutes: tiny images, the test preset, a lighter evaluation.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the room, the run and the evaluation.")
 @click.option("--decoders", default=None, help="Decoder weights folder, or 'random' (default: the weights shipped with nicepipe).")

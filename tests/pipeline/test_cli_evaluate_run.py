@@ -163,5 +163,7 @@ def test_mode_conflicts(nicepipe, ws, workspace):
     assert r.exit_code == 1 and "a run knows its sequence" in r.stderr
     r = nicepipe("evaluate", "base", "--mesh-source", "tsdf", ws=ws)
     assert r.exit_code == 1 and "has no TSDF baseline" in r.stderr and "nicepipe baseline tsdf" in r.stderr
+    r = nicepipe("evaluate", "base", "--reference", "colmap", "--gt-mesh", "gt.ply", ws=ws)
+    assert r.exit_code == 1 and "do not combine it with --gt-mesh" in r.stderr
     r = nicepipe("evaluate")  # an empty workspace
     assert r.exit_code == 1 and "nothing to evaluate" in r.stderr
