@@ -146,6 +146,30 @@ def test_missing_ground_truth_mesh_reports_reconstruction_unavailable(nicepipe, 
     assert (run / "eval" / "trajectory.png").is_file() and not (run / "eval" / "mesh_views.png").exists()
 
 
+def test_sequence_without_poses_needs_a_reference(nicepipe, ws, tmp_path):
+    """A user's own recording: no ground truth, so the evaluation must point at a reference."""
+    from dataclasses import replace
+
+    from nicepipe.datasets.store import Sequence, SequenceWriter
+
+    src = Path(json.loads((ws / "runs" / "base" / "run.json").read_text())["sequence"])
+    bare = tmp_path / "bare.h5"
+    with Sequence(src) as seq, SequenceWriter(bare, dataset=seq.dataset, scene=seq.scene, camera=seq.camera, depth_scale=seq.depth_scale,
+                                              source="", preprocess=[], has_pose=False, expected_frames=len(seq)) as writer:
+        for i in range(len(seq)):
+            writer.append(replace(seq.frame(i), pose=None))
+    run = copy_run(ws, "own")
+    meta = json.loads((run / "run.json").read_text())
+    meta["sequence"] = str(bare)
+    (run / "run.json").write_text(json.dumps(meta))
+    r = nicepipe("evaluate", "own", ws=ws)
+    assert r.exit_code == 1 and f"sequence {bare} has no ground-truth poses" in r.stderr and "--reference redwood|colmap" in r.stderr
+    write_reference(ws, "colmap", np.eye(4))
+    r = nicepipe("evaluate", "own", "--reference", "colmap", "--samples", 2000, "--depth-views", 0, "--json", ws=ws)
+    assert r.exit_code == 0, r
+    assert last_json(r.stdout)["ground_truth"]["method"] == "colmap" and (run / "eval_colmap" / "metrics.json").is_file()
+
+
 def test_mismatched_timestamps(nicepipe, ws):
     run = copy_run(ws, "shifted")
     t, c2w = read_tum_trajectory(run / "trajectory.txt")
