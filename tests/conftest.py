@@ -12,7 +12,9 @@ from click.testing import CliRunner
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("NICEPIPE_SHARED_DATA", REPO.parent / "shared" / "data"))
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# One thread: small torch work on 2 shared cores runs several times faster without OpenMP fan-out,
+# and results do not depend on the thread count chosen by the machine.
+torch.set_num_threads(1)
 
 
 @pytest.fixture

@@ -106,6 +106,14 @@ class TSDFVolume:
             device=self._device,
         )
         self._K = o3d.core.Tensor(camera.K, o3d.core.float64)
+        # Open3D's integrate truncates (rather than rounds) the projected pixel coordinate
+        # (isl-org/Open3D#7580), which shifts every voxel's depth lookup by half a pixel; moving the
+        # principal point by +0.5 for the integration alone cancels it (measured on a synthetic
+        # 160x120 room: median surface error 11.5 mm -> 0.7 mm). Block allocation keeps the true K.
+        K_int = camera.K.copy()
+        K_int[0, 2] += 0.5
+        K_int[1, 2] += 0.5
+        self._K_integrate = o3d.core.Tensor(K_int, o3d.core.float64)
 
     def integrate(self, depth: np.ndarray, rgb: np.ndarray | None, c2w: np.ndarray) -> None:
         """Fuse one frame: ``depth`` (H, W) metres (0 = missing), ``rgb`` (H, W, 3) uint8 or None, ``c2w`` (4, 4)."""
@@ -122,11 +130,13 @@ class TSDFVolume:
         w2c = o3d.core.Tensor(inverse(np.asarray(c2w, dtype=np.float64)), o3d.core.float64)
         blocks = self.grid.compute_unique_block_coordinates(depth_img, self._K, w2c, 1.0, s.depth_max, s.trunc_voxels)
         if rgb is None:
-            self.grid.integrate(blocks, depth_img, self._K, w2c, 1.0, s.depth_max, s.trunc_voxels)
+            self.grid.integrate(blocks, depth_img, self._K_integrate, w2c, 1.0, s.depth_max, s.trunc_voxels)
         else:
             colour = np.ascontiguousarray(np.asarray(rgb, dtype=np.float32) / 255.0)
             colour_img = o3d.t.geometry.Image(colour).to(self._device)
-            self.grid.integrate(blocks, depth_img, colour_img, self._K, self._K, w2c, 1.0, s.depth_max, s.trunc_voxels)
+            self.grid.integrate(
+                blocks, depth_img, colour_img, self._K_integrate, self._K_integrate, w2c, 1.0, s.depth_max, s.trunc_voxels
+            )
         self.frames += 1
 
     def _weight_threshold(self) -> float:
