@@ -44,7 +44,19 @@ def repository_root(start: Path | None = None) -> Path | None:
 
 
 def command_line() -> str:
-    """The command as typed (best effort: the interpreter's argv)."""
+    """The command that ran: from click when called through the CLI (also in-process, e.g. from
+    tests, where argv is the test runner's), else the interpreter's argv."""
+    import click
+
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None:
+        parts = [ctx.command_path]
+        for name, value in ctx.params.items():
+            if value is None or value is False:
+                continue
+            flag = "--" + name.replace("_", "-")
+            parts.append(flag if value is True else f"{flag} {value}")
+        return " ".join(parts)
     args = list(sys.argv)
     if args and args[0].endswith("nicepipe"):
         args[0] = "nicepipe"
