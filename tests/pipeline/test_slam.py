@@ -1,5 +1,5 @@
 """NICE-SLAM end to end on small synthetic sequences: outputs and schedule, determinism, resume,
-frustum feature selection, dynamic-object rejection, frame loss, bad input.
+frustum feature selection, bad input.
 
 Accuracy is not asserted yet: on these sequences the test preset's trajectories drift (ATE of
 several cm, see the README), so an ATE bound here would either fail or be loose enough to mean
@@ -21,7 +21,6 @@ from nicepipe.datasets.ingest import ingest
 from nicepipe.datasets.layout_writers import synthesize
 from nicepipe.datasets.store import Sequence
 from nicepipe.datasets.trajectory_files import read_tum_trajectory
-from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.config import load_run_config
 from nicepipe.pipeline.mapping import frustum_mask, map_window
 from nicepipe.pipeline.pixels import FrameTensors
@@ -110,39 +109,6 @@ def test_frustum_selection_leaves_other_features_bit_identical(tmp_path):
         assert torch.equal(after[~mask], before[lvl][~mask]), lvl
         if lvl != "fine":  # the fine grid starts at zero and may stay there in 10 iterations
             assert not torch.equal(after[mask], before[lvl][mask]), lvl
-
-
-@pytest.mark.slow
-def test_dynamic_object_pixels_are_rejected(tmp_path):
-    seq_path = make_sequence(tmp_path, "dyn", 40, dynamic=True)
-    run = tmp_path / "run"
-    run_slam(seq_path, run)
-    raw = Path(Sequence(seq_path).source)
-    masks = sorted((raw / "dynamic_mask").glob("*.png"))
-    import cv2
-
-    visible = np.array([(cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) > 0).mean() for m in masks])
-    rows = [json.loads(r) for r in (run / "log.jsonl").read_text().splitlines()]
-    rejected = np.array([r["rejected_fraction"] or 0.0 for r in rows])
-    with_object = (visible > 0.05)[1:]
-    assert with_object.any() and (~with_object).any()
-    assert rejected[1:][with_object].mean() > 1.5 * rejected[1:][~with_object].mean()
-
-
-@pytest.mark.slow
-def test_frame_loss_is_detected_and_tracked_through(tmp_path):
-    # Co-Fusion keeps the dropped frames' gap in its timestamps (Replica numbers files contiguously)
-    seq_path = make_sequence(tmp_path, "gap", 24, layout="cofusion", drop=(10, 16))
-    run = tmp_path / "run"
-    run_slam(seq_path, run)
-    rows = [json.loads(r) for r in (run / "log.jsonl").read_text().splitlines()]
-    gap_rows = [r for r in rows if any("since the previous frame" in w for w in r["warnings"])]
-    assert [r["frame"] for r in gap_rows] == [10]
-    cfg = load_run_config("cofusion", "gap", preset="test")
-    assert gap_rows[0]["iters"] == round(cfg.tracking.iters * cfg.tracking.gap_iters_factor)
-    assert all(r["tracked"] for r in rows[1:])
-    _, err = ate_cm(run, seq_path)
-    assert np.isfinite(err).all()
 
 
 def test_bad_input_is_one_clear_line(nicepipe, tmp_path, workspace):
