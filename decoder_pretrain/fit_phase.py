@@ -3,9 +3,10 @@
 At run time NICE-SLAM never runs the encoder: mapping optimises the grid features directly
 (Adam, lr 0.1) through the frozen decoders (paper Sec. 3.4). A decoder trained only behind a
 ConvONet encoder has seen encoder features, not features in the middle of such an optimisation,
-and measured here it is a much slower prior than it could be (``nicepipe decoders eval``: a
-400-step encoder-trained mid decoder reached 0.77 uniform IoU after 200 fitting steps; 1600 more
-steps of this phase took it to 0.89).
+and measured here it is a much slower prior than it could be (one held-out room, an early
+version of the ``decoders eval`` protocol that still counted near-surface points outside the room
+bound: a 400-step encoder-trained mid decoder reached 0.77 uniform IoU after 200 fitting steps,
+1600 steps of this phase took it to 0.89, a random decoder 0.55).
 
 So, after the encoder phase (:mod:`nicepipe.decoder_pretrain.train`), each level's decoder is
 trained further jointly with ``slots`` feature grids, each over a crop of a training room, each
