@@ -6,7 +6,6 @@ Uses the session's tiny real run (tests/tools/tiny_run.py); SLAM accuracy is nev
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import sys
 from pathlib import Path
@@ -15,7 +14,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from tiny_run import SCENE, copy_run, ground_truth, is_png_with_content, make_exact, shared_workspace, write_reference  # noqa: E402
+from tiny_run import SCENE, copy_run, ground_truth, is_png_with_content, make_exact, private_workspace, shared_workspace, write_reference  # noqa: E402
 
 from nicepipe.datasets.ingest import ingest  # noqa: E402
 from nicepipe.datasets.trajectory_files import read_tum_trajectory, write_tum_trajectory  # noqa: E402
@@ -35,12 +34,7 @@ def shared(tmp_path_factory):
 
 @pytest.fixture
 def ws(shared, tmp_path):
-    """A private workspace: a copy of the tiny run, the shared sequence and raw folder linked."""
-    mine = tmp_path / "own_ws"
-    (mine / "runs").mkdir(parents=True)
-    shutil.copytree(shared / "runs" / "base", mine / "runs" / "base")
-    os.symlink(shared / "sequences", mine / "sequences")
-    return mine
+    return private_workspace(shared, tmp_path)
 
 
 def test_evaluate_run_writes_eval_folder(nicepipe, ws):

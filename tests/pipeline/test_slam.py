@@ -71,7 +71,8 @@ def test_end_to_end_outputs_and_schedule(static_run, static_seq):
     assert np.isfinite(ate) and len(errors) == 40
     rows = [json.loads(r) for r in (static_run / "log.jsonl").read_text().splitlines()]
     assert [r["frame"] for r in rows] == list(range(40))
-    assert rows[0]["mapped"] and rows[-1]["mapped"] and rows[5]["mapped"] and not rows[6]["mapped"]
+    every = load_run_config("replica", "room", preset="test").mapping.every
+    assert [r["mapped"] for r in rows] == [j == 0 or j % every == 0 or j == 39 for j in range(40)]
     assert all(r["tracked"] for r in rows[1:])
     assert (static_run / "config.yaml").is_file() and list((static_run / "checkpoints").glob("frame_*.pt"))
 

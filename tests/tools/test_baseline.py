@@ -7,12 +7,10 @@ on the ground-truth mesh to within a fraction of a voxel.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 
 import numpy as np
 import pytest
-from tiny_run import copy_run, ground_truth, is_png_with_content, make_exact, shared_workspace
+from tiny_run import copy_run, ground_truth, is_png_with_content, make_exact, private_workspace, shared_workspace
 
 from nicepipe.datasets.trajectory_files import read_tum_trajectory, write_tum_trajectory
 from nicepipe.errors import NicepipeError
@@ -40,11 +38,7 @@ def ws(tmp_path_factory):
 
 @pytest.fixture
 def own_ws(ws, tmp_path):
-    mine = tmp_path / "own_ws"
-    (mine / "runs").mkdir(parents=True)
-    shutil.copytree(ws / "runs" / "base", mine / "runs" / "base")
-    os.symlink(ws / "sequences", mine / "sequences")
-    return mine
+    return private_workspace(ws, tmp_path)
 
 
 def test_tsdf_with_exact_poses_lies_on_the_ground_truth(own_ws):

@@ -12,7 +12,7 @@ import shutil
 
 import numpy as np
 import pytest
-from tiny_run import SCENE, copy_run, ground_truth, is_png_with_content, make_exact, shared_workspace, write_reference
+from tiny_run import SCENE, copy_run, ground_truth, is_png_with_content, make_exact, private_workspace, shared_workspace, write_reference
 
 from nicepipe.datasets.trajectory_files import read_tum_trajectory, write_tum_trajectory
 from nicepipe.errors import NicepipeError
@@ -43,12 +43,7 @@ def ws(tmp_path_factory):
 
 @pytest.fixture
 def own_ws(ws, tmp_path):
-    """A private workspace holding a copy of the tiny run (runs/base) and the shared sequence."""
-    mine = tmp_path / "own_ws"
-    (mine / "runs").mkdir(parents=True)
-    shutil.copytree(ws / "runs" / "base", mine / "runs" / "base")
-    os.symlink(ws / "sequences", mine / "sequences")
-    return mine
+    return private_workspace(ws, tmp_path)
 
 
 def test_open_run_folder_reads_the_run(ws):

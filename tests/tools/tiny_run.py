@@ -70,6 +70,17 @@ def copy_workspace(src: Path, dst: Path) -> Path:
     return dst
 
 
+def private_workspace(shared: Path, tmp_path: Path) -> Path:
+    """A workspace of one test's own: a copy of the tiny run (runs/base), the shared sequences linked."""
+    import os
+
+    mine = tmp_path / "own_ws"
+    (mine / "runs").mkdir(parents=True)
+    shutil.copytree(shared / "runs" / "base", mine / "runs" / "base")
+    os.symlink(shared / "sequences", mine / "sequences")
+    return mine
+
+
 def copy_run(ws: Path, name: str, src: str = "base") -> Path:
     """``ws/runs/<name>`` as a copy of ``ws/runs/<src>``."""
     dst = ws / "runs" / name
