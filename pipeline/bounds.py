@@ -33,7 +33,7 @@ def _rgbd(o3d, seq: Sequence, i: int, depth_max: float):
 def estimate_bound(
     seq: Sequence,
     first_pose: np.ndarray,
-    frames: range,
+    frames: list[int] | range,
     *,
     margin: float,
     stride: int = 5,

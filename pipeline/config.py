@@ -9,7 +9,6 @@ Each part of the SLAM system receives only its own sub-config.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -194,7 +193,3 @@ def load_saved_config(path: Path) -> RunConfig:
 
 def config_yaml(config: RunConfig) -> str:
     return dump_yaml(config)
-
-
-def replace(config, **changes):  # noqa: ANN001, ANN201 - thin alias so callers need not import dataclasses
-    return dataclasses.replace(config, **changes)

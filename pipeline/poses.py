@@ -9,8 +9,13 @@ Quaternions follow the TUM file order (qx, qy, qz, qw), scalar last, as scipy do
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:  # torch is imported lazily so that readers and tools load without it
+    import torch
 
 from nicepipe.errors import NicepipeError
 
