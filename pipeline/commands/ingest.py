@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.commands.options import parse_numbers
 
 
 def parse_frames(text: str | None) -> slice | None:
@@ -28,15 +29,7 @@ def parse_frames(text: str | None) -> slice | None:
 
 
 def parse_intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
-    if text is None:
-        return None
-    try:
-        vals = tuple(float(x) for x in text.split(","))
-    except ValueError as exc:
-        raise NicepipeError(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy") from exc
-    if len(vals) != 4:
-        raise NicepipeError(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy, got {len(vals)}")
-    return vals  # type: ignore[return-value]
+    return parse_numbers("--intrinsics", text, ("fx", "fy", "cx", "cy"))  # type: ignore[return-value]
 
 
 @click.command()

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.commands.options import parse_numbers
 
 LAYOUT_NAMES = ("replica", "scannet", "tum", "cofusion", "apartment")
 
@@ -26,15 +27,7 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 
 def parse_distortion(text: str | None) -> tuple[float, float, float, float, float] | None:
     """``k1,k2,p1,p2,k3`` -> a 5-tuple."""
-    if text is None:
-        return None
-    try:
-        vals = tuple(float(x) for x in text.split(","))
-    except ValueError as exc:
-        raise NicepipeError(f"--distortion {text!r}: expected five numbers k1,k2,p1,p2,k3") from exc
-    if len(vals) != 5:
-        raise NicepipeError(f"--distortion {text!r}: expected five numbers k1,k2,p1,p2,k3, got {len(vals)}")
-    return vals  # type: ignore[return-value]
+    return parse_numbers("--distortion", text, ("k1", "k2", "p1", "p2", "k3"))  # type: ignore[return-value]
 
 
 @click.command()

@@ -1,0 +1,20 @@
+"""Parsers for option values shared by several commands."""
+
+from __future__ import annotations
+
+from nicepipe.errors import NicepipeError
+
+
+def parse_numbers(option: str, text: str | None, names: tuple[str, ...]) -> tuple[float, ...] | None:
+    """``"a,b,c"`` -> floats, exactly ``len(names)`` of them; errors name the option and the expected form."""
+    if text is None:
+        return None
+    words = {4: "four", 5: "five"}.get(len(names), str(len(names)))
+    form = f"expected {words} numbers {','.join(names)}"
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise NicepipeError(f"{option} {text!r}: {form}") from exc
+    if len(vals) != len(names):
+        raise NicepipeError(f"{option} {text!r}: {form}, got {len(vals)}")
+    return vals
