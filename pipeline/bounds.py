@@ -3,7 +3,9 @@
 NICE-SLAM's grids are dense over a hand-set bound. For sequences without one (own recordings,
 unknown scenes) nicepipe runs a quick Open3D RGB-D odometry pre-pass over every ``stride``-th
 frame, chains it from the first frame's pose, back-projects a subsample of each visited frame's
-depth, and takes the 0.5-99.5 percentile box of those points plus a margin. Ground-truth poses
+depth, and takes the 0.5-99.5 percentile box of those points, grown to hold the camera centres,
+plus a margin. (A camera outside the bound sees free space up to the box, see ``render``, but its
+near samples clamp to the border features, so the bound holds the cameras.) Ground-truth poses
 are never used (the same run is possible on a sequence without them). Geometry outside the
 bound clamps to the grid border, so a slightly small bound degrades gracefully.
 """
@@ -52,6 +54,7 @@ def estimate_bound(
     rng = np.random.default_rng(0)
     pose = np.array(first_pose, dtype=np.float64)
     clouds = []
+    centres = []
     failures = 0
     prev = None
     for i in visit:
@@ -65,6 +68,7 @@ def estimate_bound(
             else:
                 failures += 1
                 pose = prev[0]
+        centres.append(pose[:3, 3].copy())
         depth = seq.depth(i)
         depth = np.where(depth < depth_max, depth, 0.0)
         pts = backproject(cam, depth, pose)
@@ -74,8 +78,9 @@ def estimate_bound(
     if not clouds:
         raise NicepipeError(f"cannot derive a scene bound for {seq.path}: no frame has valid depth; set `bound` in the config")
     pts = np.concatenate(clouds)
-    lo = np.percentile(pts, 0.5, axis=0) - margin
-    hi = np.percentile(pts, 99.5, axis=0) + margin
+    centres = np.asarray(centres)
+    lo = np.minimum(np.percentile(pts, 0.5, axis=0), centres.min(axis=0)) - margin
+    hi = np.maximum(np.percentile(pts, 99.5, axis=0), centres.max(axis=0)) + margin
     if failures:
         log.warning("bound pre-pass: RGB-D odometry failed on %d of %d frame pairs", failures, len(visit) - 1)
     return np.stack([lo, hi]), {"frames_used": len(visit), "odometry_failures": failures, "points": int(len(pts))}

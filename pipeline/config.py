@@ -28,6 +28,15 @@ class TrackingConfig:
 
     iters: int = 10
     """optimisation iterations per frame"""
+    optimizer: str = "adam"
+    """``adam``: the paper's (quaternion + translation, Adam). ``lm``: damped Gauss-Newton
+    (Levenberg-Marquardt) steps on a 6-DoF twist about the camera centre, minimising the same
+    loss; each iteration costs one forward and at most one backward pass, like Adam's. Adam's
+    steps are about ``lr`` per coordinate whatever the gradient, so from a perfect start it walks
+    away by ~lr per iteration; measured on a synthetic room, the LM steps settle (see README)."""
+    lm_damping: float = 1e-2
+    """LM: initial damping (times the diagonal of the approximate Hessian); /3 after a step that
+    lowers the loss, x4 after one that does not"""
     lr: float = 1e-3
     """Adam learning rate of the pose parameters"""
     lr_decay: float = 1.0
@@ -142,6 +151,8 @@ class RunConfig:
             raise NicepipeError(f"bound: every minimum must be below its maximum, got {self.bound}")
         if self.tracking.iters < 0 or self.mapping.iters < 1 or self.mapping.every < 1:
             raise NicepipeError("tracking.iters must be >= 0, mapping.iters and mapping.every >= 1")
+        if self.tracking.optimizer not in ("adam", "lm"):
+            raise NicepipeError(f"tracking.optimizer: expected adam or lm, got {self.tracking.optimizer!r}")
         if self.mapping.window < 2:
             raise NicepipeError(f"mapping.window must be at least 2, got {self.mapping.window}")
 

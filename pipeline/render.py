@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from nicepipe.pipeline.camera import Camera, Rays, image_rays
-from nicepipe.pipeline.sampling import SamplingConfig, sample_depths
+from nicepipe.pipeline.sampling import SamplingConfig, bound_entry_exit, sample_depths
 from nicepipe.pipeline.scene import QueryResult, SceneModel
 
 Field = Callable[[Tensor], QueryResult]
@@ -72,20 +72,30 @@ def composite(weights: Tensor, z_vals: Tensor, colors: Tensor | None = None) -> 
     return depth, var, color
 
 
-def _outside(points: Tensor, bound: Tensor) -> Tensor:
-    b = bound.to(points)
-    return ((points < b[0]) | (points > b[1])).any(dim=-1)
+def _outside_bound(rays: Rays, z_vals: Tensor, bound: Tensor) -> tuple[Tensor, Tensor]:
+    """(N * S,) masks of samples outside ``bound``: before the ray enters the box (free space: a
+    camera outside the bound must not see a wall at its lens) and after it has left (occupied,
+    so every ray terminates)."""
+    with torch.no_grad():
+        b = bound.to(rays.origins)
+        origins, directions = rays.origins.detach(), rays.directions.detach()
+        points = origins[:, None, :] + directions[:, None, :] * z_vals[..., None]
+        outside = ((points < b[0]) | (points > b[1])).any(dim=-1)
+        entry, _ = bound_entry_exit(origins, directions, b)
+        before = outside & (z_vals <= entry[:, None])
+        return before.reshape(-1), (outside & ~before).reshape(-1)
 
 
 def _render_chunk(field: Field, rays: Rays, z_vals: Tensor, occupied_outside: Tensor | None) -> RenderOutput:
     n, s = z_vals.shape
     points = (rays.origins[:, None, :] + rays.directions[:, None, :] * z_vals[..., None]).reshape(-1, 3)
     q = field(points)
-    outside = None if occupied_outside is None else _outside(points, occupied_outside)
+    masks = None if occupied_outside is None else _outside_bound(rays, z_vals, occupied_outside)
 
     def weights_of(occ: Tensor) -> Tensor:
-        if outside is not None:
-            occ = torch.where(outside, torch.ones_like(occ), occ)
+        if masks is not None:
+            before, beyond = masks
+            occ = torch.where(beyond, torch.ones_like(occ), torch.where(before, torch.zeros_like(occ), occ))
         return termination_weights(occ.reshape(n, s))
 
     w = weights_of(q.occupancy)

@@ -54,11 +54,18 @@ class SamplingConfig:
         return self.n_stratified + (self.n_importance if with_depth else 0)
 
 
-def bound_exit(origins: Tensor, directions: Tensor, bound: Tensor) -> Tensor:
-    """Distance (N,) at which each ray leaves the axis-aligned ``bound`` (2, 3) (slab method)."""
+def bound_entry_exit(origins: Tensor, directions: Tensor, bound: Tensor) -> tuple[Tensor, Tensor]:
+    """Distances (N,), (N,) at which each ray enters (0 when it starts inside) and leaves the
+    axis-aligned ``bound`` (2, 3) (slab method). A ray that misses the box has entry > exit."""
     d = torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
     t = (bound[None].to(origins) - origins[:, None, :]) / d[:, None, :]  # (N, 2, 3)
-    return t.max(dim=1).values.min(dim=1).values
+    entry = t.min(dim=1).values.max(dim=1).values.clamp_min(0.0)
+    return entry, t.max(dim=1).values.min(dim=1).values
+
+
+def bound_exit(origins: Tensor, directions: Tensor, bound: Tensor) -> Tensor:
+    """Distance (N,) at which each ray leaves the axis-aligned ``bound`` (2, 3)."""
+    return bound_entry_exit(origins, directions, bound)[1]
 
 
 def sample_depths(

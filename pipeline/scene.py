@@ -52,6 +52,14 @@ class SceneConfig:
     """The scene bound is grown to a multiple of this (metres); None: the mid voxel size."""
     init_std: float = 0.01
     """Standard deviation of the N(0, std²) initialisation of the coarse, mid and colour grids."""
+    free_space_init: bool = True
+    """Centre the mid grid's N(0, std²) initialisation on a feature that the frozen mid decoder
+    reads as free space (logit -0.5, occupancy 0.007), found by a short fit at start-up. nicepipe's
+    pretrained mid decoder reads a near-zero feature as occupied (logit 0.13, occupancy 0.78, 97 %
+    of the room), so the paper's N(0, 0.01²) start is a solid block that the first mapping call
+    must carve; on a synthetic room that carving failed or not depending on where the bound put
+    the grid vertices (median depth error after the first mapping 0.6 cm with one bound, 18 cm
+    with the bound moved by 10 cm). False: the paper's initialisation."""
     hidden_size: int = 32
     """Decoder hidden width."""
     n_blocks: int = 5
@@ -144,6 +152,9 @@ class SceneModel(nn.Module):
         self.middle_decoder = decoders["middle"]
         self.fine_decoder = decoders["fine"]
         self.color_decoder = ColorDecoder(arch, generator)
+        if cfg.free_space_init:
+            with torch.no_grad():
+                self.grids.middle.features += free_space_feature(self.middle_decoder, self.grids.bound, cfg.channels)
 
     @property
     def bound(self) -> Tensor:
@@ -214,3 +225,27 @@ class SceneModel(nn.Module):
             "color": self.grids.color.trainable_parameters(),
             "color_decoder": list(self.color_decoder.parameters()),
         }
+
+
+FREE_SPACE_LOGIT = -0.5
+
+
+def free_space_feature(decoder: OccupancyDecoder, bound: Tensor, channels: int, *, steps: int = 60, n_points: int = 2048) -> Tensor:
+    """(channels,) a constant feature for which ``decoder`` gives logit ``FREE_SPACE_LOGIT`` at
+    points spread over ``bound``: a least-squares fit with Adam from zero, on its own fixed seed
+    (deterministic, and the run's random stream is untouched)."""
+    g = torch.Generator().manual_seed(0)
+    b = bound.detach().cpu().to(torch.float32)
+    device = next(decoder.parameters()).device
+    points = (b[0] + (b[1] - b[0]) * torch.rand(n_points, 3, generator=g)).to(device)
+    feature = torch.zeros(channels, device=device, requires_grad=True)
+    optimizer = torch.optim.Adam([feature], lr=0.05)
+    with torch.enable_grad():
+        embedded = decoder.embedding(points).detach()
+        for _ in range(steps):
+            logit = decoder(points, feature.expand(n_points, channels), embedded)
+            loss = (logit - FREE_SPACE_LOGIT).square().mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+    return feature.detach().to(bound.device)

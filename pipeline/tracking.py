@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from nicepipe.pipeline import poses
-from nicepipe.pipeline.camera import Camera
+from nicepipe.pipeline.camera import Camera, Rays
 from nicepipe.pipeline.config import TrackingConfig
 from nicepipe.pipeline.observed import ObservedSpace
 from nicepipe.pipeline.pixels import FrameTensors, frame_rays, sample_pixels
@@ -66,6 +66,15 @@ def per_pixel_loss(out: RenderOutput, depth: Tensor, rgb: Tensor, config: Tracki
     return geo
 
 
+def _kept_loss(loss_px: Tensor, outlier_factor: float) -> tuple[Tensor, Tensor]:
+    """The frame loss over the pixels that survive the 10x-median rejection, and their mask."""
+    with torch.no_grad():
+        finite = torch.isfinite(loss_px)
+        median = loss_px[finite].median() if finite.any() else torch.tensor(0.0)
+        keep = finite & (loss_px <= outlier_factor * median)
+    return (loss_px[keep].mean() if keep.any() else loss_px.sum() * 0.0), keep
+
+
 def track(
     scene: SceneModel,
     camera: Camera,
@@ -80,12 +89,44 @@ def track(
     lr_factor: float = 1.0,
     perturb: bool = False,
 ) -> TrackingResult:
-    """Optimise the pose of ``frame`` from ``init_c2w`` (4, 4); the scene stays frozen."""
+    """Optimise the pose of ``frame`` from ``init_c2w`` (4, 4); the scene stays frozen.
+
+    ``lr_factor`` scales Adam's learning rate; for ``lm`` it divides the initial damping (a frame
+    after a gap needs longer first steps in both)."""
     start = time.perf_counter()
     n_iters = config.iters if iters is None else iters
-    device = scene.device
     scene.requires_grad_(False)
-    param = poses.matrix_to_quaternion_translation_torch(torch.as_tensor(init_c2w)).to(torch.float32).to(device)
+    field = tracking_field(scene, observed if config.coarse_prediction else None, config.use_color)
+    u, v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
+    pixels = _PixelDraw(frame, config, generator, u, v)
+    run = _track_lm if config.optimizer == "lm" else _track_adam
+    best, first_loss, best_loss, done, rejected = run(
+        scene, camera, frame, field, pixels, np.array(init_c2w, dtype=np.float64), config, sampling, generator,
+        n_iters, lr_factor, perturb,
+    )
+    return TrackingResult(
+        poses.orthonormalize(best), first_loss, best_loss, done, float(np.mean(rejected)) if rejected else 0.0,
+        time.perf_counter() - start,
+    )
+
+
+class _PixelDraw:
+    """The pixels of an iteration: one draw per frame, or a new draw per iteration if asked."""
+
+    def __init__(self, frame: FrameTensors, config: TrackingConfig, generator: torch.Generator, u: Tensor, v: Tensor):
+        self.frame, self.config, self.generator = frame, config, generator
+        self.u, self.v = u, v
+
+    def at(self, it: int) -> tuple[Tensor, Tensor]:
+        if self.config.resample_pixels and it > 0:
+            self.u, self.v = sample_pixels(self.frame.depth, self.config.pixels, self.config.ignore_edge, self.generator)
+        return self.u, self.v
+
+
+def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, generator, n_iters, lr_factor, perturb):  # noqa: ANN001, ANN202
+    """The paper's tracking: Adam on quaternion + translation, lowest-loss pose kept."""
+    device = scene.device
+    param = poses.matrix_to_quaternion_translation_torch(torch.as_tensor(init)).to(torch.float32).to(device)
     quat = param[:4].clone().requires_grad_(True)
     trans = param[4:].clone().requires_grad_(True)
     lr = config.lr * lr_factor
@@ -95,26 +136,18 @@ def track(
     ])
     decay = config.lr_decay ** (1.0 / max(n_iters - 1, 1))
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
-    field = tracking_field(scene, observed if config.coarse_prediction else None, config.use_color)
-    best_loss, best = math.inf, np.array(init_c2w, dtype=np.float64)
+    best_loss, best = math.inf, init
     first_loss = math.nan
     rejected = []
-    u, v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
     for it in range(n_iters + 1):
         c2w = poses.quaternion_translation_to_matrix_torch(torch.cat([quat, trans]))
-        if config.resample_pixels and it > 0:
-            u, v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
+        u, v = pixels.at(it)
         if len(u) == 0:
             break
         rays = frame_rays(camera, frame, c2w, u, v)
         out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=generator)
-        loss_px = per_pixel_loss(out, rays.depth, rays.rgb, config)
-        with torch.no_grad():
-            finite = torch.isfinite(loss_px)
-            median = loss_px[finite].median() if finite.any() else torch.tensor(0.0)
-            keep = finite & (loss_px <= config.outlier_factor * median)
-            rejected.append(1.0 - float(keep.float().mean()))
-        loss = loss_px[keep].mean() if keep.any() else loss_px.sum() * 0.0
+        loss, keep = _kept_loss(per_pixel_loss(out, rays.depth, rays.rgb, config), config.outlier_factor)
+        rejected.append(1.0 - float(keep.float().mean()))
         value = float(loss.detach())
         if it == 0:
             first_loss = value
@@ -127,7 +160,88 @@ def track(
         loss.backward()
         optimizer.step()
         scheduler.step()
-    best = poses.orthonormalize(best)
-    return TrackingResult(
-        best, first_loss, best_loss, n_iters, float(np.mean(rejected)) if rejected else 0.0, time.perf_counter() - start
-    )
+    return best, first_loss, best_loss, n_iters, rejected
+
+
+def rotation_exp(omega: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of the rotation vector ``omega`` (Rodrigues)."""
+    angle = float(np.linalg.norm(omega))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = omega / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+
+
+def apply_twist(c2w: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """``c2w`` moved by ``twist`` = (v, omega): the camera centre by v (world frame), its axes rotated
+    by omega about the centre. Perturbing about the centre keeps translation and rotation apart."""
+    out = np.array(c2w, dtype=np.float64)
+    out[:3, :3] = rotation_exp(twist[3:]) @ out[:3, :3]
+    out[:3, 3] += twist[:3]
+    return out
+
+
+def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, generator, n_iters, lr_factor, perturb):  # noqa: ANN001, ANN202
+    """Levenberg-Marquardt on the tracking loss, one render per iteration.
+
+    Every ray's outputs depend on its own origin and direction only, so one backward pass of the
+    frame loss gives each pixel's gradient G_i with respect to the twist (v: origin moves by v;
+    omega: direction d turns to d + omega x d, so dl/domega = d x dl/dd). The loss is a sum of
+    absolute values, so the Hessian is approximated as in iteratively reweighted least squares,
+    H = sum_i G_i G_i^T / l_i, and the step is -(H + lambda diag H)^-1 g. A step that does not lower
+    the loss is undone and the damping raised; the pose of lowest loss is kept, as with Adam.
+    """
+    device = scene.device
+    best, best_loss, first_loss = init, math.inf, math.nan
+    best_g = best_h = None
+    damping = config.lm_damping / max(lr_factor, 1e-12)
+    current = init
+    rejected = []
+    done = 0
+    for it in range(n_iters + 1):
+        u, v = pixels.at(it)
+        if len(u) == 0:
+            break
+        base = frame_rays(camera, frame, torch.as_tensor(current, dtype=torch.float32, device=device), u, v)
+        need_grad = it < n_iters
+        origins = base.origins.detach().clone().requires_grad_(need_grad)
+        directions = base.directions.detach().clone().requires_grad_(need_grad)
+        rays = Rays(origins, directions, base.pixels, base.depth, base.rgb)
+        with torch.set_grad_enabled(need_grad):
+            out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=generator)
+            loss_px = per_pixel_loss(out, rays.depth, rays.rgb, config)
+            loss, keep = _kept_loss(loss_px, config.outlier_factor)
+        rejected.append(1.0 - float(keep.float().mean()))
+        value = float(loss.detach())
+        if it == 0:
+            first_loss = value
+        improved = math.isfinite(value) and value < best_loss
+        if improved:
+            best_loss, best = value, current
+            damping = max(damping / 3.0, 1e-7)
+        else:
+            damping *= 4.0
+        done = it
+        if it == n_iters:
+            break
+        if improved:
+            if not keep.any():
+                break
+            loss.backward()
+            grads = torch.cat([origins.grad, torch.linalg.cross(directions.detach(), directions.grad, dim=1)], dim=1)
+            grads = grads[keep].to(torch.float64).cpu().numpy()
+            n_kept = grads.shape[0]
+            per_pixel = grads * n_kept  # the gradient of each pixel's own loss
+            weight = 1.0 / np.maximum(loss_px.detach()[keep].to(torch.float64).cpu().numpy(), 1e-3)
+            best_g = grads.sum(axis=0)
+            best_h = (per_pixel * weight[:, None]).T @ per_pixel / n_kept
+        if best_g is None:
+            break
+        system = best_h + damping * np.diag(np.diag(best_h)) + 1e-12 * np.eye(6)
+        try:
+            step = -np.linalg.solve(system, best_g)
+        except np.linalg.LinAlgError:
+            break
+        current = apply_twist(best, step)
+    return best, first_loss, best_loss, done, rejected
