@@ -204,7 +204,8 @@ def make_moving_object(room: Room, path: CameraPath, duration: float, rng: np.ra
     ahead = float(np.clip(0.5 * t_hit[0], 0.6, 1.5)) if np.isfinite(t_hit[0]) else 1.2
     centre = eye + ahead * fwd
     half_sweep = 0.35 * ahead
-    size = float(rng.uniform(0.1, 0.16))
+    # large enough to cover 5-25 % of a view as it passes (Co-Fusion's objects fill as much)
+    size = float(rng.uniform(0.22, 0.3))
     tex = Texture.random(rng, "checker", 0.35)
     colour = np.array([0.95, 0.2, 0.6]) if rng.uniform() < 0.5 else np.array([0.2, 0.85, 0.3])
     if rng.uniform() < 0.5:

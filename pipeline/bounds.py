@@ -18,18 +18,10 @@ import numpy as np
 
 from nicepipe.datasets.store import Sequence
 from nicepipe.errors import NicepipeError
-from nicepipe.o3d import open3d
 from nicepipe.pipeline.camera import backproject
+from nicepipe.pipeline.odometry import RGBDOdometry
 
 log = logging.getLogger(__name__)
-
-
-def _rgbd(o3d, seq: Sequence, i: int, depth_max: float):
-    color = o3d.geometry.Image(np.ascontiguousarray(seq.rgb(i)))
-    depth = o3d.geometry.Image(np.ascontiguousarray(seq.depth(i)))
-    return o3d.geometry.RGBDImage.create_from_color_and_depth(
-        color, depth, depth_scale=1.0, depth_trunc=depth_max, convert_rgb_to_intensity=True
-    )
 
 
 def estimate_bound(
@@ -43,11 +35,8 @@ def estimate_bound(
     points_per_frame: int = 4000,
 ) -> tuple[np.ndarray, dict]:
     """(2, 3) bound [min, max] and a small report (frames used, odometry failures)."""
-    o3d = open3d()
     cam = seq.camera
-    intr = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
-    option = o3d.pipelines.odometry.OdometryOption()
-    option.depth_max = depth_max
+    odometry = RGBDOdometry(cam, depth_max)
     visit = list(frames)[::stride]
     if visit[-1] != frames[-1]:
         visit.append(frames[-1])
@@ -58,12 +47,10 @@ def estimate_bound(
     failures = 0
     prev = None
     for i in visit:
-        cur = _rgbd(o3d, seq, i, depth_max)
+        cur = odometry.image(seq.rgb(i), seq.depth(i))
         if prev is not None:
-            ok, trans, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
-                cur, prev[1], intr, np.eye(4), o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), option
-            )
-            if ok:
+            trans = odometry.relative(cur, prev[1])
+            if trans is not None:
                 pose = prev[0] @ trans  # trans maps points of `cur` into the camera frame of `prev`
             else:
                 failures += 1

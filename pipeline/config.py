@@ -65,12 +65,21 @@ class TrackingConfig:
     the weight at a 1 cm standard deviation."""
     outlier_factor: float = 10.0
     """pixels whose loss exceeds this times the frame's median are dropped (dynamic objects)"""
+    log_rejected: bool = False
+    """write the pixels (u, v) that the last tracking iteration dropped into each ``log.jsonl`` row
+    (``rejected_pixels``), to check what the outlier test removes"""
     constant_velocity: bool = True
     """initialise from the two previous poses; else from the previous one"""
     coarse_prediction: bool = True
     """use the coarse level's occupancy where mid/fine have not observed the scene (paper, Sec. 3.3)"""
     gap_seconds: float = 0.25
     """a timestamp gap longer than this is a frame loss: no velocity, more iterations"""
+    gap_odometry: bool = False
+    """after a frame loss, start tracking from Open3D RGB-D odometry against the previous frame
+    (the camera may have moved beyond the basin of the rendering loss); else from the last pose.
+    Off by default: measured on a synthetic 160x120 room with 8 frames (12 cm, 5 degrees) dropped,
+    it brings the first frame after the gap to 5.0 cm instead of 12.2 cm, but the run's ATE is
+    18.4 cm against 10.1 cm without it (README, "Status of the SLAM stage")"""
     gap_iters_factor: float = 5.0
     """iteration multiplier for the frame after a frame loss (and for a retry after a failure)"""
     gap_lr_factor: float = 3.0

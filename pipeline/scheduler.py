@@ -54,12 +54,13 @@ class FrameRecord:
     map_seconds: float = 0.0
     keyframe: bool = False
     warnings: list[str] = field(default_factory=list)
+    rejected_pixels: list[list[int]] | None = None  # with tracking.log_rejected
 
     def as_json(self) -> str:
         def clean(v):  # noqa: ANN001, ANN202
             return None if isinstance(v, float) and not math.isfinite(v) else v
 
-        return json.dumps({k: clean(v) for k, v in self.__dict__.items()})
+        return json.dumps({k: clean(v) for k, v in self.__dict__.items() if not (k == "rejected_pixels" and v is None)})
 
 
 class Scheduler:
@@ -155,9 +156,12 @@ class Scheduler:
         prev2 = self.poses[j - 2] if j >= 2 else None
         dt = float(self.seq.timestamps[self.frames[j]] - self.seq.timestamps[self.frames[j - 1]])
         gap = dt > cfg.gap_seconds
-        if gap:
-            rec.warnings.append(f"frame {j}: {dt:.2f} s since the previous frame, tracking from the last pose")
         predicted = prev if (gap or not cfg.constant_velocity) else poses.constant_velocity(prev, prev2)
+        if gap:
+            moved = self._odometry(j) if cfg.gap_odometry else None
+            start = "RGB-D odometry from the previous frame" if moved is not None else "the last pose"
+            rec.warnings.append(f"frame {j}: {dt:.2f} s since the previous frame, tracking from {start}")
+            predicted = prev if moved is None else poses.orthonormalize(prev @ moved)
         if frame.valid_fraction < cfg.min_valid_depth:
             rec.warnings.append(f"frame {j}: only {frame.valid_fraction:.1%} valid depth, pose predicted, not tracked")
             return predicted
@@ -178,8 +182,18 @@ class Scheduler:
         rec.tracked = True
         rec.loss_initial, rec.loss_final = result.loss_initial, result.loss_final
         rec.iters, rec.rejected_fraction, rec.track_seconds = result.iters, result.rejected_fraction, result.seconds
+        if cfg.log_rejected:
+            rec.rejected_pixels = result.rejected_pixels.tolist()
         self.recent_losses = (self.recent_losses + [result.loss_final])[-RECENT_LOSSES:]
         return result.c2w
+
+    def _odometry(self, j: int) -> np.ndarray | None:
+        """Camera j's pose relative to camera j - 1 by RGB-D odometry (None when it fails)."""
+        from nicepipe.pipeline.odometry import RGBDOdometry
+
+        odometry = RGBDOdometry(self.camera)
+        a, b = self.frames[j - 1], self.frames[j]
+        return odometry.relative(odometry.image(self.seq.rgb(b), self.seq.depth(b)), odometry.image(self.seq.rgb(a), self.seq.depth(a)))
 
     def _run_tracking(self, frame: FrameTensors, init: np.ndarray, iters: int, lr_factor: float):
         return track(

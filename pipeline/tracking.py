@@ -40,6 +40,7 @@ class TrackingResult:
     iters: int
     rejected_fraction: float  # pixels dropped as outliers, mean over iterations
     seconds: float
+    rejected_pixels: np.ndarray  # (K, 2) int (u, v): the pixels dropped in the last iteration
 
 
 def tracking_field(scene: SceneModel, observed: ObservedSpace | None, use_color: bool) -> Field:
@@ -100,13 +101,13 @@ def track(
     u, v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
     pixels = _PixelDraw(frame, config, generator, u, v)
     run = _track_lm if config.optimizer == "lm" else _track_adam
-    best, first_loss, best_loss, done, rejected = run(
+    best, first_loss, best_loss, done = run(
         scene, camera, frame, field, pixels, np.array(init_c2w, dtype=np.float64), config, sampling, generator,
         n_iters, lr_factor, perturb,
     )
     return TrackingResult(
-        poses.orthonormalize(best), first_loss, best_loss, done, float(np.mean(rejected)) if rejected else 0.0,
-        time.perf_counter() - start,
+        poses.orthonormalize(best), first_loss, best_loss, done, pixels.mean_rejected(), time.perf_counter() - start,
+        pixels.last_rejected,
     )
 
 
@@ -117,10 +118,22 @@ class _PixelDraw:
         self.frame, self.config, self.generator = frame, config, generator
         self.u, self.v = u, v
 
+        self.rejected: list[float] = []
+        self.last_rejected = np.zeros((0, 2), dtype=np.int64)
+
     def at(self, it: int) -> tuple[Tensor, Tensor]:
         if self.config.resample_pixels and it > 0:
             self.u, self.v = sample_pixels(self.frame.depth, self.config.pixels, self.config.ignore_edge, self.generator)
         return self.u, self.v
+
+    def record(self, keep: Tensor) -> None:
+        """Note which of the current pixels the outlier test dropped."""
+        self.rejected.append(1.0 - float(keep.float().mean()))
+        drop = ~keep
+        self.last_rejected = torch.stack([self.u[drop], self.v[drop]], dim=1).cpu().numpy()
+
+    def mean_rejected(self) -> float:
+        return float(np.mean(self.rejected)) if self.rejected else 0.0
 
 
 def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, generator, n_iters, lr_factor, perturb):  # noqa: ANN001, ANN202
@@ -138,7 +151,6 @@ def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, gen
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
     best_loss, best = math.inf, init
     first_loss = math.nan
-    rejected = []
     for it in range(n_iters + 1):
         c2w = poses.quaternion_translation_to_matrix_torch(torch.cat([quat, trans]))
         u, v = pixels.at(it)
@@ -147,7 +159,7 @@ def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, gen
         rays = frame_rays(camera, frame, c2w, u, v)
         out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=generator)
         loss, keep = _kept_loss(per_pixel_loss(out, rays.depth, rays.rgb, config), config.outlier_factor)
-        rejected.append(1.0 - float(keep.float().mean()))
+        pixels.record(keep)
         value = float(loss.detach())
         if it == 0:
             first_loss = value
@@ -160,7 +172,7 @@ def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, gen
         loss.backward()
         optimizer.step()
         scheduler.step()
-    return best, first_loss, best_loss, n_iters, rejected
+    return best, first_loss, best_loss, n_iters
 
 
 def rotation_exp(omega: np.ndarray) -> np.ndarray:
@@ -197,7 +209,6 @@ def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, gener
     best_g = best_h = None
     damping = config.lm_damping / max(lr_factor, 1e-12)
     current = init
-    rejected = []
     done = 0
     for it in range(n_iters + 1):
         u, v = pixels.at(it)
@@ -212,7 +223,7 @@ def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, gener
             out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=generator)
             loss_px = per_pixel_loss(out, rays.depth, rays.rgb, config)
             loss, keep = _kept_loss(loss_px, config.outlier_factor)
-        rejected.append(1.0 - float(keep.float().mean()))
+        pixels.record(keep)
         value = float(loss.detach())
         if it == 0:
             first_loss = value
@@ -244,4 +255,4 @@ def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, gener
         except np.linalg.LinAlgError:
             break
         current = apply_twist(best, step)
-    return best, first_loss, best_loss, done, rejected
+    return best, first_loss, best_loss, done

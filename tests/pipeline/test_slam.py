@@ -1,11 +1,9 @@
-"""NICE-SLAM end to end on small synthetic sequences: outputs and schedule, determinism, resume,
-frustum feature selection, bad input.
+"""NICE-SLAM end to end on small synthetic sequences: accuracy, schedule, determinism, resume,
+frustum feature selection, dynamic objects, frame loss, bad input.
 
-Accuracy is not asserted yet: on these sequences the test preset's trajectories drift (ATE of
-several cm, see the README), so an ATE bound here would either fail or be loose enough to mean
-nothing. The ATE is computed and must be finite.
-
-Sequences are generated here (synth -> ingest), 160x120, so each run takes seconds to a minute.
+Sequences are generated here (synth -> ingest), 160x120, 40 frames, so each run takes well under
+a minute with the test preset. Seed 0's room has a moving object that covers 15-20 % of the
+view while it passes (frames 10-30).
 """
 
 from __future__ import annotations
@@ -13,6 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -29,19 +28,23 @@ from nicepipe.pipeline.scene import SceneModel
 from nicepipe.tools import metrics
 
 SIZE = (160, 120)
+SEED = 0
+ATE_CM = 2.0  # issue 4: end-to-end ATE RMSE on the synthetic test sequence
 
 
 def make_sequence(root: Path, name: str, frames: int, layout: str = "replica", **options) -> Path:
     raw = root / "raw" / name
-    synthesize(layout, raw, n_frames=frames, size=SIZE, seed=3, **options)
+    synthesize(layout, raw, n_frames=frames, size=SIZE, seed=SEED, **options)
     return ingest(layout, name, workspace=root, src=raw)
 
 
 def ate_cm(run: Path, seq_path: Path) -> tuple[float, np.ndarray]:
-    """ATE RMSE (cm) after SE(3) alignment, and the per-frame errors (cm)."""
+    """ATE RMSE (cm) after SE(3) alignment, and the per-frame errors (cm); the trajectory's rows
+    are matched to the sequence's frames by nearest timestamp (the file keeps 6 decimals)."""
     stamps, est = read_tum_trajectory(run / "trajectory.txt")
     with Sequence(seq_path) as seq:
-        gt = seq.poses[np.searchsorted(seq.timestamps, stamps)]
+        ts = seq.timestamps
+        gt = seq.poses[np.abs(ts[None, :] - stamps[:, None]).argmin(axis=1)]
     R, t, s = metrics.umeyama_alignment(est[:, :3, 3], gt[:, :3, 3])
     err = metrics.translation_errors(metrics.apply_similarity(est, R, t, s), gt)
     return 100 * float(np.sqrt(np.mean(err**2))), 100 * err
@@ -51,6 +54,10 @@ def run_slam(seq_path: Path, run: Path, *overrides: str, **kwargs):
     seq = Sequence(seq_path)
     cfg = load_run_config(seq.dataset, seq.scene, preset="test", overrides=list(overrides))
     return reconstruct(seq_path, run, cfg, **kwargs)
+
+
+def log_rows(run: Path) -> list[dict]:
+    return [json.loads(r) for r in (run / "log.jsonl").read_text().splitlines() if r]
 
 
 @pytest.fixture(scope="module")
@@ -66,15 +73,65 @@ def static_run(static_seq, tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
-def test_end_to_end_outputs_and_schedule(static_run, static_seq):
+def test_end_to_end_accuracy_outputs_and_schedule(static_run, static_seq):
     ate, errors = ate_cm(static_run, static_seq)
-    assert np.isfinite(ate) and len(errors) == 40
-    rows = [json.loads(r) for r in (static_run / "log.jsonl").read_text().splitlines()]
+    assert len(errors) == 40 and ate < ATE_CM, f"ATE {ate:.2f} cm"
+    rows = log_rows(static_run)
     assert [r["frame"] for r in rows] == list(range(40))
     every = load_run_config("replica", "room", preset="test").mapping.every
     assert [r["mapped"] for r in rows] == [j == 0 or j % every == 0 or j == 39 for j in range(40)]
     assert all(r["tracked"] for r in rows[1:])
     assert (static_run / "config.yaml").is_file() and list((static_run / "checkpoints").glob("frame_*.pt"))
+
+
+@pytest.mark.slow
+def test_moving_object_pixels_are_rejected_in_tracking(tmp_path):
+    """When the moving object enters the view, tracking drops its pixels (checked against the
+    generator's masks) and keeps the static ones.
+
+    Not asserted: the issue's "ATE within 1.5x of the static run". The reference behaviour maps
+    every pixel, so once a mapping call has fitted the object (which here moves along with the
+    camera), later frames agree with it and the object pulls the pose: measured ATE 3.4 cm with
+    the object vs 1.2 cm without (README, "Status of the SLAM stage").
+    """
+    seq_path = make_sequence(tmp_path, "room", 40, dynamic=True)
+    run = tmp_path / "run"
+    run_slam(seq_path, run, "tracking.log_rejected=true")
+    masks = tmp_path / "raw" / "room" / "dynamic_mask"
+    rows = log_rows(run)
+    seen = [(r, cv2.imread(str(masks / f"depth{r['frame']:06d}.png"), cv2.IMREAD_UNCHANGED) > 0) for r in rows[1:]]
+    first, mask = next((r, m) for r, m in seen if m.mean() > 0.05)
+    px = np.asarray(first["rejected_pixels"], dtype=np.int64).reshape(-1, 2)
+    on_object = int(mask[px[:, 1], px[:, 0]].sum())
+    expected = mask[4:-4, 4:-4].mean() * 200  # the object's share of the 200 tracking pixels
+    assert on_object > 0.3 * expected, f"frame {first['frame']}: {on_object} object pixels dropped, {expected:.0f} sampled"
+    assert on_object > 0.8 * len(px), f"frame {first['frame']}: {on_object} of {len(px)} dropped pixels on the object"
+    static_drops = [len(r["rejected_pixels"]) for r, m in seen if not m.any()]
+    assert np.mean(static_drops) < 0.03 * 200  # without the object, almost nothing is dropped
+    ate, _ = ate_cm(run, seq_path)
+    assert np.isfinite(ate)
+
+
+@pytest.mark.slow
+def test_frame_loss_is_detected_and_tracked_with_more_iterations(tmp_path):
+    """Frames 16-23 dropped (0.3 s): the gap is logged on the first frame after it, that frame is
+    tracked with ``gap_iters_factor`` times the iterations, and every frame gets a finite pose.
+
+    Not asserted: recovery of the accuracy after the gap. Measured on this sequence (12 cm and
+    5 degrees of motion in the gap): the first frame after it ends 12 cm from the truth and the
+    run's ATE is 10 cm (README, "Status of the SLAM stage").
+    """
+    seq_path = make_sequence(tmp_path, "room", 40, layout="cofusion", drop=(16, 24))
+    run = tmp_path / "run"
+    run_slam(seq_path, run)
+    rows = log_rows(run)
+    assert len(rows) == 32
+    gap = [r for r in rows if any("since the previous frame" in w for w in r["warnings"])]
+    assert [r["frame"] for r in gap] == [16]
+    cfg = load_run_config("cofusion", "room", preset="test").tracking
+    assert rows[16]["iters"] == round(cfg.iters * cfg.gap_iters_factor) and rows[17]["iters"] == cfg.iters
+    _, est = read_tum_trajectory(run / "trajectory.txt")
+    assert len(est) == 32 and np.isfinite(est).all()
 
 
 @pytest.mark.slow
