@@ -122,7 +122,10 @@ def reconstruct(
         bound = np.asarray(meta["bound"], dtype=np.float64)
     else:
         bound, bound_info = resolve_bound(config, seq, frames, first_pose)
-    scene = SceneModel(torch.as_tensor(bound, dtype=torch.float32), config.scene, build_decoders(config), generator).to(device)
+    scene = SceneModel(torch.as_tensor(bound, dtype=torch.float32), config.scene, build_decoders(config), generator)
+    if not resume and config.scene.free_space_init:
+        scene.start_in_free_space()
+    scene = scene.to(device)
     scheduler = Scheduler(seq, frames, config, scene, first_pose)
     log_path = run_dir / "log.jsonl"
     if resume:

@@ -72,16 +72,14 @@ def composite(weights: Tensor, z_vals: Tensor, colors: Tensor | None = None) -> 
     return depth, var, color
 
 
-def _outside_bound(rays: Rays, z_vals: Tensor, bound: Tensor) -> tuple[Tensor, Tensor]:
-    """(N * S,) masks of samples outside ``bound``: before the ray enters the box (free space: a
-    camera outside the bound must not see a wall at its lens) and after it has left (occupied,
-    so every ray terminates)."""
+def _outside_bound(rays: Rays, z_vals: Tensor, points: Tensor, bound: Tensor) -> tuple[Tensor, Tensor]:
+    """(N * S,) masks of the sample ``points`` (N * S, 3) outside ``bound``: before the ray enters
+    the box (free space: a camera outside the bound must not see a wall at its lens) and after it
+    has left (occupied, so every ray terminates)."""
     with torch.no_grad():
-        b = bound.to(rays.origins)
-        origins, directions = rays.origins.detach(), rays.directions.detach()
-        points = origins[:, None, :] + directions[:, None, :] * z_vals[..., None]
-        outside = ((points < b[0]) | (points > b[1])).any(dim=-1)
-        entry, _ = bound_entry_exit(origins, directions, b)
+        b = bound.to(points)
+        outside = ((points < b[0]) | (points > b[1])).any(dim=-1).reshape(z_vals.shape)
+        entry, _ = bound_entry_exit(rays.origins.detach(), rays.directions.detach(), b)
         before = outside & (z_vals <= entry[:, None])
         return before.reshape(-1), (outside & ~before).reshape(-1)
 
@@ -90,7 +88,7 @@ def _render_chunk(field: Field, rays: Rays, z_vals: Tensor, occupied_outside: Te
     n, s = z_vals.shape
     points = (rays.origins[:, None, :] + rays.directions[:, None, :] * z_vals[..., None]).reshape(-1, 3)
     q = field(points)
-    masks = None if occupied_outside is None else _outside_bound(rays, z_vals, occupied_outside)
+    masks = None if occupied_outside is None else _outside_bound(rays, z_vals, points.detach(), occupied_outside)
 
     def weights_of(occ: Tensor) -> Tensor:
         if masks is not None:

@@ -54,7 +54,7 @@ class SceneConfig:
     """Standard deviation of the N(0, std²) initialisation of the coarse, mid and colour grids."""
     free_space_init: bool = True
     """Centre the mid grid's N(0, std²) initialisation on a feature that the frozen mid decoder
-    reads as free space (logit -0.5, occupancy 0.007), found by a short fit at start-up. nicepipe's
+    reads as free space (logit -0.5, occupancy 0.007), found by a short fit when a run starts. nicepipe's
     pretrained mid decoder reads a near-zero feature as occupied (logit 0.13, occupancy 0.78, 97 %
     of the room), so the paper's N(0, 0.01²) start is a solid block that the first mapping call
     must carve; on a synthetic room that carving failed or not depending on where the bound put
@@ -152,9 +152,12 @@ class SceneModel(nn.Module):
         self.middle_decoder = decoders["middle"]
         self.fine_decoder = decoders["fine"]
         self.color_decoder = ColorDecoder(arch, generator)
-        if cfg.free_space_init:
-            with torch.no_grad():
-                self.grids.middle.features += free_space_feature(self.middle_decoder, self.grids.bound, cfg.channels)
+
+    @torch.no_grad()
+    def start_in_free_space(self) -> None:
+        """Shift the mid grid by :func:`free_space_feature` (``SceneConfig.free_space_init``); for
+        the start of a run only: a model about to load a checkpoint does not need the fit."""
+        self.grids.middle.features += free_space_feature(self.middle_decoder, self.grids.bound, self.config.channels)
 
     @property
     def bound(self) -> Tensor:

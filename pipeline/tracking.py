@@ -98,8 +98,7 @@ def track(
     n_iters = config.iters if iters is None else iters
     scene.requires_grad_(False)
     field = tracking_field(scene, observed if config.coarse_prediction else None, config.use_color)
-    u, v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
-    pixels = _PixelDraw(frame, config, generator, u, v)
+    pixels = _PixelDraw(frame, config, generator)
     run = _track_lm if config.optimizer == "lm" else _track_adam
     best, first_loss, best_loss, done = run(
         scene, camera, frame, field, pixels, np.array(init_c2w, dtype=np.float64), config, sampling, generator,
@@ -114,10 +113,9 @@ def track(
 class _PixelDraw:
     """The pixels of an iteration: one draw per frame, or a new draw per iteration if asked."""
 
-    def __init__(self, frame: FrameTensors, config: TrackingConfig, generator: torch.Generator, u: Tensor, v: Tensor):
+    def __init__(self, frame: FrameTensors, config: TrackingConfig, generator: torch.Generator):
         self.frame, self.config, self.generator = frame, config, generator
-        self.u, self.v = u, v
-
+        self.u, self.v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
         self.rejected: list[float] = []
         self.last_rejected = np.zeros((0, 2), dtype=np.int64)
 

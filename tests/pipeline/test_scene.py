@@ -126,3 +126,18 @@ def test_decoders_must_fit_the_config():
         SceneModel(BOUND, SceneConfig(), {"coarse": good["coarse"], "middle": good["middle"]})
     with pytest.raises(NicepipeError, match="middle_voxel"):
         SceneConfig(middle_voxel=0)
+
+
+def test_start_in_free_space_makes_the_mid_level_empty_and_is_deterministic():
+    from nicepipe.pipeline.decoders import load_pretrained
+
+    decoders = load_pretrained(None, SceneConfig().architecture())
+    scenes = [SceneModel(BOUND, SceneConfig(), decoders, torch.Generator().manual_seed(0)) for _ in range(2)]
+    with torch.no_grad():
+        before = scenes[0].query(_points(2000), "middle").occupancy
+        for s in scenes:
+            s.start_in_free_space()
+        after = scenes[0].query(_points(2000), "middle").occupancy
+    assert before.mean() > 0.5  # the shipped mid decoder reads a near-zero feature as occupied
+    assert after.mean() < 0.05 and (after < 0.5).all()
+    assert torch.equal(scenes[0].grids.middle.features, scenes[1].grids.middle.features)
