@@ -152,3 +152,13 @@ def constant_velocity(prev: np.ndarray, prev2: np.ndarray | None) -> np.ndarray:
     if prev2 is None:
         return np.array(prev, dtype=np.float64)
     return orthonormalize(prev @ inverse(prev2) @ prev)
+
+
+def apply_twist(c2w: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """``c2w`` moved by ``twist`` = (v, omega): the camera centre by v (world frame), its axes rotated
+    by the rotation vector omega about the centre. Perturbing about the centre keeps translation
+    and rotation apart (tracking's LM steps)."""
+    out = np.array(c2w, dtype=np.float64)
+    out[:3, :3] = Rotation.from_rotvec(twist[3:]).as_matrix() @ out[:3, :3]
+    out[:3, 3] += twist[:3]
+    return out

@@ -173,25 +173,6 @@ def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, gen
     return best, first_loss, best_loss, n_iters
 
 
-def rotation_exp(omega: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of the rotation vector ``omega`` (Rodrigues)."""
-    angle = float(np.linalg.norm(omega))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = omega / angle
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
-
-
-def apply_twist(c2w: np.ndarray, twist: np.ndarray) -> np.ndarray:
-    """``c2w`` moved by ``twist`` = (v, omega): the camera centre by v (world frame), its axes rotated
-    by omega about the centre. Perturbing about the centre keeps translation and rotation apart."""
-    out = np.array(c2w, dtype=np.float64)
-    out[:3, :3] = rotation_exp(twist[3:]) @ out[:3, :3]
-    out[:3, 3] += twist[:3]
-    return out
-
-
 def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, generator, n_iters, lr_factor, perturb):  # noqa: ANN001, ANN202
     """Levenberg-Marquardt on the tracking loss, one render per iteration.
 
@@ -252,5 +233,5 @@ def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, gener
             step = -np.linalg.solve(system, best_g)
         except np.linalg.LinAlgError:
             break
-        current = apply_twist(best, step)
+        current = poses.apply_twist(best, step)
     return best, first_loss, best_loss, done
