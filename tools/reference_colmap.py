@@ -59,7 +59,10 @@ class ColmapSettings:
     """A COLMAP vocabulary-tree file; enables loop detection in sequential matching."""
     max_features: int = 8192
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
+    """COLMAP's threads. One makes the model reproducible to the bit with ``seed`` (measured on TUM
+    fr1/xyz 37 frames: 1 thread, two runs identical, 34-36 s; 2 threads, poses 2 mm apart between
+    runs, 28 s, and once in three test runs a model distorted past ``max_ratio_spread``)."""
     min_registered_fraction: float = 0.5
     """Fewer registered frames than this fraction of the sequence is a failure."""
     min_depth_ratios: int = 100
