@@ -1,19 +1,35 @@
 """Process settings that make torch fast on small shared CPUs; applied once, on import of nicepipe.
 
-- ``OMP_WAIT_POLICY=PASSIVE``: OpenMP threads sleep instead of spinning while they wait. With
-  spinning, a thread that waits starves its partner on a busy 2-core machine (measured: a
-  mapping step took 3.2 s spinning vs 1.4 s passive under load 6). libgomp reads it when torch
-  loads it, so it must be set before ``import torch``; a value the user set is kept.
+- How OpenMP threads wait at the end of each parallel region (libgomp reads it when torch loads
+  it, so :func:`apply` runs on ``import nicepipe``, before torch; a value the user set in
+  ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT`` is kept). Spinning a little (``GOMP_SPINCOUNT=30000``)
+  is fastest when the cores are free; sleeping (``OMP_WAIT_POLICY=PASSIVE``) is far better when
+  other processes compete for them, because a spinning thread starves its partner. So nicepipe
+  spins when the 1-minute load average is below half the cores at start and sleeps otherwise.
+  Measured with ``benchmarks/render.py`` (2 threads, this 2-core machine): idle, mapping / tracking
+  batch 176 / 49 ms spinning vs 220 / 68 ms sleeping; beside two busy processes, 673 / 109 ms
+  spinning vs 342 / 96 ms sleeping (libgomp's unbounded default spin: 1800 / 149 ms).
 - glibc ``mallopt``: keep freed memory for reuse instead of returning it to the system, so the
   large per-iteration gradient tables land on pages that are already mapped (zeroing a 25 MB
   table: 130 ms on fresh pages, 5 ms on reused ones).
+- Denormal floats flushed to zero (:func:`flush_denormals`) around the optimisation loops of
+  tracking, mapping and ``decoders eval``: the saturated occupancies and their gradients produce
+  denormals, which take a slow microcode path on x86. Measured with ``benchmarks/render.py`` on
+  this machine: mapping batch 364 -> 176 ms, tracking batch 103 -> 50 ms. Values below 1.2e-38
+  become zero, far under any tolerance nicepipe uses. Not process-wide: with the flag on, scipy's
+  ``cKDTree`` crashed (segfault) building a tree of 400k surface points. The flag lives in each
+  thread's MXCSR register and new threads copy their creator's, so :func:`configure_torch` starts
+  torch's OpenMP workers once with the flag on (they only ever run torch kernels) and turns it
+  off again on the main thread, which sets it only inside :func:`flush_denormals`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import os
+from collections.abc import Iterator
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
@@ -31,6 +47,67 @@ def tune_malloc() -> bool:
         return False
 
 
+_torch_configured = False
+_flush_depth = 0
+
+
+def configure_torch() -> None:
+    """Start torch's intra-op worker threads with denormals flushed (see the module docstring);
+    idempotent, called when the model code is imported. Where the workers already exist (torch
+    work before nicepipe's import) they keep their setting, which costs speed, not results."""
+    global _torch_configured
+    if _torch_configured:
+        return
+    import torch
+
+    torch.set_flush_denormal(True)
+    torch.ones(1 << 20).mul_(2.0)  # a parallel kernel: the OpenMP workers start now, with the flag
+    torch.set_flush_denormal(False)
+    _torch_configured = True
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Flush denormals to zero on this thread while the block (or decorated function) runs."""
+    global _flush_depth
+    import torch
+
+    if _flush_depth == 0:
+        torch.set_flush_denormal(True)
+    _flush_depth += 1
+    try:
+        yield
+    finally:
+        _flush_depth -= 1
+        if _flush_depth == 0:
+            torch.set_flush_denormal(False)
+
+
+SPIN_COUNT = "30000"
+
+
+def choose_wait_policy() -> str:
+    """Set the OpenMP wait policy for this process (see the module docstring) unless the user
+    did; returns what is in effect, for benchmark reports."""
+    if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ:
+        try:
+            busy = os.getloadavg()[0] >= (os.cpu_count() or 1) / 2
+        except OSError:  # no load average on this platform
+            busy = True
+        if busy:
+            os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+        else:
+            os.environ["GOMP_SPINCOUNT"] = SPIN_COUNT
+    return wait_policy()
+
+
+def wait_policy() -> str:
+    """The OpenMP wait settings in this process's environment, as one readable string."""
+    parts = [f"{k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT") if k in os.environ]
+    return ", ".join(parts) or "libgomp default"
+
+
 def apply() -> None:
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    """Everything that must happen before torch is imported; runs on ``import nicepipe``."""
+    choose_wait_policy()
     tune_malloc()

@@ -12,17 +12,14 @@ warm-up runs; the machine load (``os.getloadavg``) is printed beside it, since o
 share the cores. The last line is a JSON object with ``mapping_ms``, ``tracking_ms`` (median
 wall time), ``*_min_ms``, ``*_cpu_ms`` (median process CPU time, all threads) and ``peak_mb`` (peak resident memory of the process; on CUDA the peak allocated device memory).
 
-Usage: ``python benchmarks/render.py [--repeats N] [--threads T] [--device cuda] [--no-malloc-tune] [--profile]``
+Usage: ``python benchmarks/render.py [--repeats N] [--threads T] [--device cuda] [--profile]``
 """
 
 from __future__ import annotations
 
 import os
 
-# Sleep, do not spin, while waiting at OpenMP barriers: on cores shared with other processes a
-# spinning thread starves its partner (measured here under load 6: 2 threads, mapping 3.2 s
-# spinning vs 1.4 s passive). Read once when torch loads libgomp, so it must precede the import.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import nicepipe  # noqa: F401 - sets the OpenMP wait policy (nicepipe.runtime) before torch loads
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -37,7 +34,7 @@ from nicepipe.pipeline.camera import Camera, rays_from_pixels
 from nicepipe.pipeline.losses import color_l1, depth_l1, depth_var_weighted
 from nicepipe.pipeline.render import render_rays
 from nicepipe.pipeline.scene import SceneConfig, SceneModel
-from nicepipe.runtime import tune_malloc
+from nicepipe.runtime import flush_denormals, wait_policy
 
 ROOM0_BOUND = torch.tensor([[-2.9, 8.9], [-3.2, 5.5], [-3.5, 3.3]])  # reference configs, (3, 2) per axis
 CAMERA = Camera(1200, 680, 600.0, 600.0, 599.5, 339.5)  # Replica
@@ -75,6 +72,7 @@ def build(device: torch.device):
     mu, mv, md, mrgb = _pixels(1000, g, device)
     tu, tv, td, trgb = _pixels(200, g, device)
 
+    @flush_denormals()  # as in mapping and tracking (nicepipe.runtime)
     def mapping_step() -> None:
         scene.requires_grad_(True)
         scene.zero_grad(set_to_none=True)
@@ -83,6 +81,7 @@ def build(device: torch.device):
         loss = depth_l1(out.depth_coarse, md) + depth_l1(out.depth, md) + 0.2 * color_l1(out.color, mrgb)
         loss.backward()
 
+    @flush_denormals()
     def tracking_step() -> None:
         scene.requires_grad_(False)
         q = q0.clone().requires_grad_(True)
@@ -126,10 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--no-malloc-tune", action="store_true", help="leave glibc malloc at its defaults")
     parser.add_argument("--profile", action="store_true", help="print a torch.profiler table of one mapping step")
     args = parser.parse_args(argv)
-    tuned = False if args.no_malloc_tune else tune_malloc()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -137,8 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.cuda.reset_peak_memory_stats(device)
     scene, mapping_step, tracking_step = build(device)
     print(
-        f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, malloc tuned {tuned}, "
-        f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY')}, "
+        f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, OpenMP wait {wait_policy()}, "
         f"grids {[scene.grids.grid(l).shape for l in ('coarse', 'middle', 'fine', 'color')]}",
         file=sys.stderr,
     )
@@ -165,8 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         device=str(device),
         threads=torch.get_num_threads(),
         load=round(os.getloadavg()[0], 2),
-        malloc_tuned=tuned,
-        omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"),
+        omp_wait=wait_policy(),
     )
     print(json.dumps(results))
     return 0

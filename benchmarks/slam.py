@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see benchmarks/render.py
+import nicepipe  # noqa: F401 - sets the OpenMP wait policy (nicepipe.runtime) before torch loads
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -36,7 +36,7 @@ from nicepipe.datasets.ingest import ingest  # noqa: E402
 from nicepipe.datasets.layout_writers import synthesize  # noqa: E402
 from nicepipe.pipeline.config import load_run_config  # noqa: E402
 from nicepipe.pipeline.reconstruct import reconstruct  # noqa: E402
-from nicepipe.runtime import tune_malloc  # noqa: E402
+from nicepipe.runtime import wait_policy  # noqa: E402
 
 SIZE = (320, 240)
 SEED = 0
@@ -51,7 +51,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="extra config overrides (reported in the JSON)")
     args = parser.parse_args(argv)
-    tune_malloc()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -95,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         "device": str(device),
         "threads": torch.get_num_threads(),
         "load": round(os.getloadavg()[0], 2),
+        "omp_wait": wait_policy(),
     }
     print(
         f"tracking {results['tracking_ms']} ms/iteration, mapping {results['mapping_ms']} ms/iteration, "

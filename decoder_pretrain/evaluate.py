@@ -42,6 +42,7 @@ from nicepipe.datasets.synthetic_scene import Room, generate_room
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import OCCUPANCY_LEVELS, DecoderArchitecture, OccupancyDecoder, load_pretrained
 from nicepipe.pipeline.grids import FeatureGrid, SceneGrids
+from nicepipe.runtime import flush_denormals
 
 
 @dataclass(frozen=True)
@@ -161,6 +162,7 @@ class _Field:
         return logit
 
 
+@flush_denormals()
 def _fit(fit: _Field, labels: Tensor, stage: str, params: list[Tensor], iters: int, short: int, batch: int, lr: float,
          generator: torch.Generator, on_budget) -> None:  # noqa: ANN001
     """Adam on ``params`` for ``iters`` steps of ``batch`` random pool points; ``on_budget(step)``

@@ -33,6 +33,9 @@ from torch import Tensor, nn
 
 from nicepipe.atomic import atomic_path
 from nicepipe.errors import NicepipeError
+from nicepipe.runtime import configure_torch
+
+configure_torch()  # torch's worker threads start with denormals flushed (nicepipe.runtime)
 
 OCCUPANCY_SCALE = 10.0
 OCCUPANCY_LEVELS = ("coarse", "middle", "fine")

@@ -26,6 +26,7 @@ from nicepipe.pipeline.pixels import FrameTensors, frame_rays, sample_pixels
 from nicepipe.pipeline.render import Field, RenderOutput, render_rays_with_field
 from nicepipe.pipeline.sampling import SamplingConfig
 from nicepipe.pipeline.scene import SceneModel
+from nicepipe.runtime import flush_denormals
 
 VAR_EPS = 1e-10
 
@@ -76,6 +77,7 @@ def _kept_loss(loss_px: Tensor, outlier_factor: float) -> tuple[Tensor, Tensor]:
     return (loss_px[keep].mean() if keep.any() else loss_px.sum() * 0.0), keep
 
 
+@flush_denormals()
 def track(
     scene: SceneModel,
     camera: Camera,
