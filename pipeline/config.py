@@ -67,23 +67,36 @@ class TrackingConfig:
     """pixels whose loss exceeds this times the frame's median are dropped (dynamic objects)"""
     log_rejected: bool = False
     """write the pixels (u, v) that the last tracking iteration dropped into each ``log.jsonl`` row
-    (``rejected_pixels``), to check what the outlier test removes"""
+    (``rejected_pixels``) and those the free-space test left out (``moving_pixel_list``), to check
+    what the two tests remove"""
     constant_velocity: bool = True
     """initialise from the two previous poses; else from the previous one"""
     coarse_prediction: bool = True
     """use the coarse level's occupancy where mid/fine have not observed the scene (paper, Sec. 3.3)"""
     gap_seconds: float = 0.25
     """a timestamp gap longer than this is a frame loss: no velocity, more iterations"""
-    gap_odometry: bool = False
-    """after a frame loss, start tracking from Open3D RGB-D odometry against the previous frame
-    (the camera may have moved beyond the basin of the rendering loss); else from the last pose.
-    Off by default: measured on a synthetic 160x120 room with 8 frames (12 cm, 5 degrees) dropped,
-    it brings the first frame after the gap to 5.0 cm instead of 12.2 cm, but the run's ATE is
-    18.4 cm against 10.1 cm without it (README, "Status of the SLAM stage")"""
+    gap_start: str = "icp"
+    """where tracking starts after a frame loss (the camera may have moved beyond the basin of
+    the rendering loss): ``icp``, the pose found by point-to-plane ICP of the frame's depth against
+    the keyframes' depth at their estimated poses (``pipeline/relocalise.py``), from the last pose;
+    ``odometry``, Open3D RGB-D odometry against the previous frame; ``last``, the last pose.
+    Measured on a synthetic 160x120 room with 8 frames (12 cm, 5 degrees) dropped (README, "Status
+    of the SLAM stage")"""
+    gap_min_fitness: float = 0.3
+    """the ICP pose is used only when at least this fraction of the frame's points found a
+    keyframe point within 5 cm; else tracking starts from the last pose"""
     gap_iters_factor: float = 5.0
     """iteration multiplier for the frame after a frame loss (and for a retry after a failure)"""
     gap_lr_factor: float = 3.0
     """learning-rate multiplier for the frame after a frame loss (and for a retry after a failure)"""
+    reject_moving: bool = True
+    """before tracking, leave out the pixels whose point (at the predicted pose) lies in front of
+    what one of the last ``moving_keyframes`` keyframes observed along the same ray: it moved
+    (``pipeline/free_space.py``); the 10x-median test then handles what is left"""
+    moving_margin: float = 0.1
+    """how far in front (metres, plus 2 % of the depth) counts as a free-space violation"""
+    moving_keyframes: int = 3
+    """how many of the latest keyframes the free-space test compares with"""
     min_valid_depth: float = 0.02
     """fraction of valid depth pixels below which a frame is not tracked (pose predicted, warned)"""
     blowup_factor: float = 20.0
@@ -129,6 +142,12 @@ class MappingConfig:
     """only optimise grid features inside the current view frustum"""
     frustum_depth_margin: float = 0.5
     """features up to this far behind the observed depth count as inside the frustum (metres)"""
+    reject_moving: bool = True
+    """leave out of mapping the pixels whose point lies in front of what another window frame
+    observed along the same ray (it moved; ``pipeline/free_space.py``). False: every pixel is
+    fitted, as in the paper"""
+    moving_margin: float = 0.1
+    """how far in front (metres, plus 2 % of the depth) counts as a free-space violation"""
 
 
 @dataclass(frozen=True)
@@ -162,6 +181,8 @@ class RunConfig:
             raise NicepipeError("tracking.iters must be >= 0, mapping.iters and mapping.every >= 1")
         if self.tracking.optimizer not in ("adam", "lm"):
             raise NicepipeError(f"tracking.optimizer: expected adam or lm, got {self.tracking.optimizer!r}")
+        if self.tracking.gap_start not in ("icp", "odometry", "last"):
+            raise NicepipeError(f"tracking.gap_start: expected icp, odometry or last, got {self.tracking.gap_start!r}")
         if self.mapping.window < 2:
             raise NicepipeError(f"mapping.window must be at least 2, got {self.mapping.window}")
 

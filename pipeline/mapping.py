@@ -25,11 +25,13 @@ from torch import Tensor
 from nicepipe.pipeline import losses, poses
 from nicepipe.pipeline.camera import Camera, concat_rays
 from nicepipe.pipeline.config import MappingConfig
+from nicepipe.pipeline.free_space import moving_pixels
 from nicepipe.pipeline.grids import FeatureGrid
 from nicepipe.pipeline.pixels import FrameTensors, frame_rays, sample_pixels
 from nicepipe.pipeline.render import render_rays
 from nicepipe.pipeline.sampling import SamplingConfig
 from nicepipe.pipeline.scene import SceneModel
+from nicepipe.runtime import flush_denormals
 
 GRID_LEVELS = ("coarse", "middle", "fine", "color")
 
@@ -42,6 +44,7 @@ class MappingResult:
     iters: int
     seconds: float
     trainable_fraction: dict[str, float] = field(default_factory=dict)
+    moving_pixels: dict[int, int] = field(default_factory=dict)  # per window frame, left out (reject_moving)
 
 
 def frustum_mask(grid: FeatureGrid, camera: Camera, c2w: np.ndarray, depth: Tensor, margin: float) -> Tensor:
@@ -69,6 +72,7 @@ def stage_of(it: int, iters: int, config: MappingConfig) -> str:
     return "color"
 
 
+@flush_denormals()
 def map_window(
     scene: SceneModel,
     camera: Camera,
@@ -120,6 +124,14 @@ def map_window(
     }
     fixed = {idx: torch.as_tensor(c2w, dtype=torch.float32, device=device) for idx, c2w in window_poses.items()}
     per_frame = max(1, config.pixels // len(window))
+    # the depth images pixels are drawn from: with reject_moving, moving pixels read as no depth
+    sample_depth = {frame.index: frame.depth for frame in window}
+    rejected = {}
+    if config.reject_moving and len(window) > 1:
+        masks = moving_pixels(camera, [f.depth for f in window], [window_poses[f.index] for f in window], config.moving_margin)
+        for frame, moving in zip(window, masks):
+            sample_depth[frame.index] = torch.where(moving, torch.zeros_like(frame.depth), frame.depth)
+            rejected[frame.index] = int(moving.sum())
     loss_first = loss_last = float("nan")
     for it in range(iters):
         stage = stage_of(it, iters, config)
@@ -132,7 +144,7 @@ def map_window(
                 c2w = poses.quaternion_translation_to_matrix_torch(pose_params[frame.index])
             else:
                 c2w = fixed[frame.index]
-            u, v = sample_pixels(frame.depth, per_frame, 0, generator)
+            u, v = sample_pixels(sample_depth[frame.index], per_frame, 0, generator)
             if len(u):
                 ray_parts.append(frame_rays(camera, frame, c2w, u, v))
         if not ray_parts:
@@ -165,5 +177,5 @@ def map_window(
         for idx, p in pose_params.items():
             new_poses[idx] = poses.orthonormalize(poses.quaternion_translation_to_matrix_torch(p).to(torch.float64).cpu().numpy())
     fractions = {k: float(m.float().mean()) for k, m in (frustum or {}).items() if m is not None}
-    return MappingResult(new_poses, loss_first, loss_last, iters, time.perf_counter() - start, fractions)
+    return MappingResult(new_poses, loss_first, loss_last, iters, time.perf_counter() - start, fractions, rejected)
 

@@ -52,6 +52,9 @@ class FrameRecord:
     mapped: bool = False
     map_loss: float | None = None
     map_seconds: float = 0.0
+    moving_pixels: int | None = None  # mapped frames: pixels left out of mapping (mapping.reject_moving)
+    moving_pixels_tracking: int | None = None  # pixels left out of tracking (tracking.reject_moving)
+    moving_pixel_list: list[list[int]] | None = None  # their (u, v), with tracking.log_rejected
     keyframe: bool = False
     warnings: list[str] = field(default_factory=list)
     rejected_pixels: list[list[int]] | None = None  # with tracking.log_rejected
@@ -60,7 +63,8 @@ class FrameRecord:
         def clean(v):  # noqa: ANN001, ANN202
             return None if isinstance(v, float) and not math.isfinite(v) else v
 
-        return json.dumps({k: clean(v) for k, v in self.__dict__.items() if not (k == "rejected_pixels" and v is None)})
+        optional = ("rejected_pixels", "moving_pixel_list")
+        return json.dumps({k: clean(v) for k, v in self.__dict__.items() if not (k in optional and v is None)})
 
 
 class Scheduler:
@@ -154,17 +158,20 @@ class Scheduler:
         cfg = self.config.tracking
         prev = self.poses[j - 1]
         prev2 = self.poses[j - 2] if j >= 2 else None
-        dt = float(self.seq.timestamps[self.frames[j]] - self.seq.timestamps[self.frames[j - 1]])
+        dt = self._dt(j)
         gap = dt > cfg.gap_seconds
-        predicted = prev if (gap or not cfg.constant_velocity) else poses.constant_velocity(prev, prev2)
+        # no velocity across a gap: the motion over the gap is not one frame's (measured: a 36 cm
+        # gap extrapolated into the next frame lost track, 6 -> 38 cm)
+        after_gap = j >= 2 and self._dt(j - 1) > cfg.gap_seconds
+        predicted = prev if (gap or after_gap or not cfg.constant_velocity) else poses.constant_velocity(prev, prev2)
         if gap:
-            moved = self._odometry(j) if cfg.gap_odometry else None
-            start = "RGB-D odometry from the previous frame" if moved is not None else "the last pose"
+            predicted, start = self._after_gap(j, frame, prev)
             rec.warnings.append(f"frame {j}: {dt:.2f} s since the previous frame, tracking from {start}")
-            predicted = prev if moved is None else poses.orthonormalize(prev @ moved)
         if frame.valid_fraction < cfg.min_valid_depth:
             rec.warnings.append(f"frame {j}: only {frame.valid_fraction:.1%} valid depth, pose predicted, not tracked")
             return predicted
+        if cfg.reject_moving:
+            frame = self._without_moving(j, frame, predicted, rec)
         iters = int(round(cfg.iters * (cfg.gap_iters_factor if gap else 1.0)))
         lr_factor = cfg.gap_lr_factor if gap else 1.0
         result = self._run_tracking(frame, predicted, iters, lr_factor)
@@ -186,6 +193,49 @@ class Scheduler:
             rec.rejected_pixels = result.rejected_pixels.tolist()
         self.recent_losses = (self.recent_losses + [result.loss_final])[-RECENT_LOSSES:]
         return result.c2w
+
+    def _without_moving(self, j: int, frame: FrameTensors, predicted: np.ndarray, rec: FrameRecord) -> FrameTensors:
+        """``frame`` with the depth of its moving pixels (free-space test against the latest
+        keyframes, at the predicted pose) set to 0, so tracking never draws them."""
+        from nicepipe.pipeline.free_space import moving_pixels
+
+        cfg = self.config.tracking
+        views = [k for k in self.keyframes.indices if k < j][-cfg.moving_keyframes :]
+        if not views:
+            return frame
+        depths = [frame.depth] + [self.frame(k).depth for k in views]
+        moving = moving_pixels(self.camera, depths, [predicted] + [self.poses[k] for k in views], cfg.moving_margin, which=[0])[0]
+        rec.moving_pixels_tracking = int(moving.sum())
+        if cfg.log_rejected:
+            v, u = torch.nonzero(moving, as_tuple=True)
+            rec.moving_pixel_list = torch.stack([u, v], dim=1).tolist()
+        return FrameTensors(frame.index, frame.rgb, torch.where(moving, torch.zeros_like(frame.depth), frame.depth))
+
+    def _dt(self, j: int) -> float:
+        """Seconds between frame j - 1 and frame j of the run."""
+        return float(self.seq.timestamps[self.frames[j]] - self.seq.timestamps[self.frames[j - 1]])
+
+    def _after_gap(self, j: int, frame: FrameTensors, prev: np.ndarray) -> tuple[np.ndarray, str]:
+        """The starting pose after a frame loss (``tracking.gap_start``) and its description."""
+        cfg = self.config.tracking
+        if cfg.gap_start == "odometry":
+            moved = self._odometry(j)
+            if moved is not None:
+                return poses.orthonormalize(prev @ moved), "RGB-D odometry from the previous frame"
+        elif cfg.gap_start == "icp":
+            from nicepipe.pipeline.relocalise import relocalise
+
+            # the keyframes and the last frame before the gap (the most recent view of the map)
+            views = sorted(set(self.keyframes.indices) | {j - 1})
+            keyframes = [(self.frame(k).depth.cpu().numpy(), self.poses[k]) for k in views]
+            found = relocalise(self.camera, frame.depth.cpu().numpy(), prev, keyframes)
+            if found is not None and found.fitness >= cfg.gap_min_fitness:
+                return poses.orthonormalize(found.c2w), (
+                    f"ICP against {len(keyframes)} earlier frames (fitness {found.fitness:.2f}, rmse {100 * found.rmse:.1f} cm)"
+                )
+            if found is not None:
+                return prev, f"the last pose (ICP against the keyframes: fitness {found.fitness:.2f} too low)"
+        return prev, "the last pose"
 
     def _odometry(self, j: int) -> np.ndarray | None:
         """Camera j's pose relative to camera j - 1 by RGB-D odometry (None when it fails)."""
@@ -237,6 +287,7 @@ class Scheduler:
         )
         self.observed.mark(middle)
         rec.mapped, rec.map_loss, rec.map_seconds = True, result.loss_last, result.seconds
+        rec.moving_pixels = result.moving_pixels.get(j)
         if self.keyframes.should_add(j, first):
             self.keyframes.add(j)
             rec.keyframe = True

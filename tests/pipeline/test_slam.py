@@ -32,9 +32,9 @@ SEED = 0
 ATE_CM = 2.0  # issue 4: end-to-end ATE RMSE on the synthetic test sequence
 
 
-def make_sequence(root: Path, name: str, frames: int, layout: str = "replica", **options) -> Path:
+def make_sequence(root: Path, name: str, frames: int, layout: str = "replica", seed: int = SEED, **options) -> Path:
     raw = root / "raw" / name
-    synthesize(layout, raw, n_frames=frames, size=SIZE, seed=SEED, **options)
+    synthesize(layout, raw, n_frames=frames, size=SIZE, seed=seed, **options)
     return ingest(layout, name, workspace=root, src=raw)
 
 
@@ -85,14 +85,16 @@ def test_end_to_end_accuracy_outputs_and_schedule(static_run, static_seq):
 
 
 @pytest.mark.slow
-def test_moving_object_pixels_are_rejected_in_tracking(tmp_path):
-    """When the moving object enters the view, tracking drops its pixels (checked against the
-    generator's masks) and keeps the static ones.
+def test_moving_object_pixels_are_left_out_of_tracking(tmp_path):
+    """When the moving object enters the view, the free-space test against the keyframes leaves
+    its pixels out of tracking (checked against the generator's masks), almost nothing before it
+    appears, and the 10x-median test drops few static pixels.
 
-    Not asserted: the issue's "ATE within 1.5x of the static run". The reference behaviour maps
-    every pixel, so once a mapping call has fitted the object (which here moves along with the
-    camera), later frames agree with it and the object pulls the pose: measured ATE 3.4 cm with
-    the object vs 1.2 cm without (README, "Status of the SLAM stage").
+    Not asserted: the issue's "ATE within 1.5x of the static run". Measured with the object vs
+    without (seed 0, same settings): 1.93 vs 1.60 cm on 2 threads, 2.69 vs 1.29 cm on 1 thread (as
+    here); with both free-space tests off 3.43 vs 1.19 cm on 2 threads. On this 40-frame room with
+    the test budget each run's ATE moves by about 1 cm with any small change (README, "Status of
+    the SLAM stage"), so the ratio is not a stable pass/fail figure.
     """
     seq_path = make_sequence(tmp_path, "room", 40, dynamic=True)
     run = tmp_path / "run"
@@ -101,37 +103,39 @@ def test_moving_object_pixels_are_rejected_in_tracking(tmp_path):
     rows = log_rows(run)
     seen = [(r, cv2.imread(str(masks / f"depth{r['frame']:06d}.png"), cv2.IMREAD_UNCHANGED) > 0) for r in rows[1:]]
     first, mask = next((r, m) for r, m in seen if m.mean() > 0.05)
-    px = np.asarray(first["rejected_pixels"], dtype=np.int64).reshape(-1, 2)
+    px = np.asarray(first["moving_pixel_list"], dtype=np.int64).reshape(-1, 2)
     on_object = int(mask[px[:, 1], px[:, 0]].sum())
-    expected = mask[4:-4, 4:-4].mean() * 200  # the object's share of the 200 tracking pixels
-    assert on_object > 0.3 * expected, f"frame {first['frame']}: {on_object} object pixels dropped, {expected:.0f} sampled"
-    assert on_object > 0.8 * len(px), f"frame {first['frame']}: {on_object} of {len(px)} dropped pixels on the object"
+    assert on_object > 0.3 * mask.sum(), f"frame {first['frame']}: {on_object} of {mask.sum()} object pixels left out"
+    assert on_object > 0.8 * len(px), f"frame {first['frame']}: {on_object} of {len(px)} left-out pixels on the object"
+    before = [len(r["moving_pixel_list"]) / mask.size for r, m in seen if not m.any() and r["frame"] < first["frame"]]
+    assert before and np.mean(before) < 0.03  # before the object appears, almost nothing is left out
     static_drops = [len(r["rejected_pixels"]) for r, m in seen if not m.any()]
-    assert np.mean(static_drops) < 0.03 * 200  # without the object, almost nothing is dropped
+    assert np.mean(static_drops) < 0.03 * 200
     ate, _ = ate_cm(run, seq_path)
     assert np.isfinite(ate)
 
 
 @pytest.mark.slow
-def test_frame_loss_is_detected_and_tracked_with_more_iterations(tmp_path):
-    """Frames 16-23 dropped (0.3 s): the gap is logged on the first frame after it, that frame is
-    tracked with ``gap_iters_factor`` times the iterations, and every frame gets a finite pose.
-
-    Not asserted: recovery of the accuracy after the gap. Measured on this sequence (12 cm and
-    5 degrees of motion in the gap): the first frame after it ends 12 cm from the truth and the
-    run's ATE is 10 cm (README, "Status of the SLAM stage").
-    """
-    seq_path = make_sequence(tmp_path, "room", 40, layout="cofusion", drop=(16, 24))
+def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
+    """Frames 16-59 dropped (1.5 s; the camera moves 70 cm in the gap): the gap is logged on the
+    first frame after it, which starts from ICP against the earlier frames and is tracked with
+    ``gap_iters_factor`` times the iterations, and the frames after it are as accurate as those
+    before. Measured (seed 3): ATE 2.1 cm, frames after the gap 1.0-8.2 cm from the truth; starting
+    from the last pose instead (``tracking.gap_start=last``) loses track: 40-73 cm, ATE 21 cm."""
+    seq_path = make_sequence(tmp_path, "room", 72, layout="cofusion", seed=3, drop=(16, 60))
     run = tmp_path / "run"
     run_slam(seq_path, run)
     rows = log_rows(run)
-    assert len(rows) == 32
+    assert len(rows) == 28
     gap = [r for r in rows if any("since the previous frame" in w for w in r["warnings"])]
     assert [r["frame"] for r in gap] == [16]
+    assert any("tracking from ICP" in w for w in gap[0]["warnings"]), gap[0]["warnings"]
     cfg = load_run_config("cofusion", "room", preset="test").tracking
     assert rows[16]["iters"] == round(cfg.iters * cfg.gap_iters_factor) and rows[17]["iters"] == cfg.iters
-    _, est = read_tum_trajectory(run / "trajectory.txt")
-    assert len(est) == 32 and np.isfinite(est).all()
+    ate, errors = ate_cm(run, seq_path)
+    assert len(errors) == 28 and np.isfinite(errors).all()
+    assert ate < 4.0, f"ATE {ate:.2f} cm"
+    assert np.median(errors[16:]) < 1.5 * np.median(errors[1:16]) + 1.0, errors.round(1).tolist()
 
 
 @pytest.mark.slow
