@@ -5,7 +5,10 @@
   ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT`` is kept). Spinning a little (``GOMP_SPINCOUNT=30000``)
   is fastest when the cores are free; sleeping (``OMP_WAIT_POLICY=PASSIVE``) is far better when
   other processes compete for them, because a spinning thread starves its partner. So nicepipe
-  spins when the 1-minute load average is below half the cores at start and sleeps otherwise.
+  spins when the 1-minute load average at start is below the number of cores minus 0.5 and sleeps
+  otherwise (the load a finished one-thread job leaves behind, about 1, still spins on 2 cores; a
+  running two-thread job, about 2, does not). Two runs started together on an idle machine both
+  spin and slow each other down several times: set ``OMP_WAIT_POLICY=PASSIVE`` for parallel jobs.
   Measured with ``benchmarks/render.py`` (2 threads, this 2-core machine): idle, mapping / tracking
   batch 176 / 49 ms spinning vs 220 / 68 ms sleeping; beside two busy processes, 673 / 109 ms
   spinning vs 342 / 96 ms sleeping (libgomp's unbounded default spin: 1800 / 149 ms).
@@ -91,7 +94,7 @@ def choose_wait_policy() -> str:
     did; returns what is in effect, for benchmark reports."""
     if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ:
         try:
-            busy = os.getloadavg()[0] >= (os.cpu_count() or 1) / 2
+            busy = os.getloadavg()[0] >= (os.cpu_count() or 1) - 0.5
         except OSError:  # no load average on this platform
             busy = True
         if busy:
