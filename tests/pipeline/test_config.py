@@ -50,6 +50,8 @@ def test_inherit_from(tmp_path):
         ("tracking.use_color=3", "tracking.use_color: expected true or false"),
         ("bound=[[0,0,0],[1,1]]", "bound"),
         ("mapping.window=1", "mapping.window"),
+        ("tracking.optimizer=sgd", "tracking.optimizer: expected adam or lm"),
+        ("tracking.gap_start=guess", "tracking.gap_start: expected icp, odometry or last"),
         ("noequals", "expected KEY=VALUE"),
     ],
 )

@@ -1,0 +1,62 @@
+"""Relocalisation after a frame loss: ICP of a frame against earlier frames (known answers)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nicepipe.datasets.synthetic import make_sequence
+from nicepipe.pipeline import poses
+from nicepipe.pipeline.camera import Camera
+from nicepipe.pipeline.relocalise import point_to_plane_icp, relocalise
+
+CAM = Camera(160, 120, 80.0, 80.0, 79.5, 59.5)
+
+
+def _box_points(rng: np.random.Generator, n: int = 6000) -> tuple[np.ndarray, np.ndarray]:
+    """Points and normals on the inside of a 4 x 3 x 2.5 m box (three visible walls and the floor)."""
+    faces = [(0, 0.0, 1.0), (0, 4.0, -1.0), (1, 0.0, 1.0), (1, 3.0, -1.0), (2, 0.0, 1.0)]
+    pts, nrm = [], []
+    for axis, value, sign in faces:
+        p = rng.uniform([0, 0, 0], [4, 3, 2.5], size=(n // len(faces), 3))
+        p[:, axis] = value
+        nl = np.zeros_like(p)
+        nl[:, axis] = sign
+        pts.append(p)
+        nrm.append(nl)
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def test_point_to_plane_icp_recovers_a_known_pose():
+    rng = np.random.default_rng(0)
+    target, normals = _box_points(rng)
+    truth = poses.apply_twist(np.eye(4), np.array([2.0, 1.5, 1.2, 0.0, 0.0, 0.0]))
+    source = (target[::3] - truth[:3, 3]) @ truth[:3, :3]  # the same points in the camera frame
+    start = poses.apply_twist(truth, np.array([0.06, -0.04, 0.03, 0.02, -0.03, 0.04]))  # 8 cm, 3 degrees off
+    found, fitness, rmse = point_to_plane_icp(source, target, normals, start, 0.3)
+    assert np.abs(found[:3, 3] - truth[:3, 3]).max() < 1e-4
+    assert np.abs(found[:3, :3] - truth[:3, :3]).max() < 1e-4
+    assert fitness == pytest.approx(1.0) and rmse < 1e-4
+
+
+def test_relocalise_finds_a_frame_after_a_gap_and_is_deterministic():
+    seq = make_sequence(3, 72, drop=(16, 60))
+    views = []
+    for i in (0, 8, 15):
+        t = float(seq.time(seq.frames[i]))
+        views.append((seq.render(CAM, t, frame=seq.frames[i]).depth, seq.path.pose(t)))
+    t = float(seq.time(seq.frames[16]))  # the first frame after the gap
+    depth, truth = seq.render(CAM, t, frame=seq.frames[16]).depth, seq.path.pose(t)
+    start = views[-1][1]
+    assert np.linalg.norm(start[:3, 3] - truth[:3, 3]) > 0.5  # the camera moved far in the gap
+    a = relocalise(CAM, depth, start, views)
+    b = relocalise(CAM, depth, start, views)
+    assert a is not None and a.fitness > 0.5
+    assert np.linalg.norm(a.c2w[:3, 3] - truth[:3, 3]) < 0.01
+    assert a.c2w.tobytes() == b.c2w.tobytes()
+
+
+def test_relocalise_without_depth_gives_none():
+    empty = np.zeros((120, 160))
+    assert relocalise(CAM, empty, np.eye(4), [(np.full((120, 160), 2.0), np.eye(4))]) is None
+    assert relocalise(CAM, np.full((120, 160), 2.0), np.eye(4), [(empty, np.eye(4))]) is None
