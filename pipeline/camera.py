@@ -191,3 +191,21 @@ def in_image(camera: Camera, u: np.ndarray, v: np.ndarray, margin: float = 0.0) 
     """Whether float pixel positions fall on the image (pixel centres at integers, so the image
     spans [-0.5, W - 0.5]), shrunk by ``margin`` pixels."""
     return (u >= -0.5 + margin) & (u <= camera.width - 0.5 - margin) & (v >= -0.5 + margin) & (v <= camera.height - 0.5 - margin)
+
+
+def pixels_seen(camera: Camera, points: torch.Tensor, c2w: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where world ``points`` (N, 3) fall in a camera at ``c2w`` (4, 4): their camera depth ``z``
+    (N,), whether they are in front of it and project onto the image at the nearest pixel centre
+    (N,) bool, and the ``depth`` (H, W) observed at that pixel (N,; 0 where not on the image).
+    Used to compare points with what a frame saw (frustum selection, the free-space test)."""
+    cam = (points - c2w[:3, 3]) @ c2w[:3, :3]  # world -> camera: R^T (p - t)
+    z = cam[:, 2]
+    ahead = z > 1e-6
+    zs = torch.where(ahead, z, torch.ones_like(z))
+    u = torch.round(camera.fx * cam[:, 0] / zs + camera.cx).to(torch.int64)
+    v = torch.round(camera.fy * cam[:, 1] / zs + camera.cy).to(torch.int64)
+    inside = ahead & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    seen = torch.zeros_like(z)
+    seen[inside] = depth.to(z.device)[v[inside], u[inside]]
+    return z, inside, seen
+

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from nicepipe.pipeline.camera import Camera, camera_directions
+from nicepipe.pipeline.camera import Camera, camera_directions, pixels_seen
 
 
 def moving_pixels(
@@ -49,16 +49,8 @@ def moving_pixels(
         for b, depth_b in enumerate(depths):
             if b == a:
                 continue
-            cam = (points - poses[b][:3, 3]) @ poses[b][:3, :3]  # world -> camera b
-            z = cam[:, 2]
-            ahead = z > 1e-3
-            zs = torch.where(ahead, z, torch.ones_like(z))
-            ub = torch.round(camera.fx * cam[:, 0] / zs + camera.cx).to(torch.int64)
-            vb = torch.round(camera.fy * cam[:, 1] / zs + camera.cy).to(torch.int64)
-            inside = valid & ahead & (ub >= 0) & (ub < camera.width) & (vb >= 0) & (vb < camera.height)
-            seen = torch.zeros_like(z)
-            seen[inside] = depth_b[vb[inside], ub[inside]]
-            moving |= inside & (seen > 0) & (z < seen - margin - 0.02 * seen)
+            z, inside, seen = pixels_seen(camera, points, poses[b], depth_b)
+            moving |= valid & inside & (seen > 0) & (z < seen - margin - 0.02 * seen)
         if moving.sum() > max_fraction * max(int(valid.sum()), 1):
             moving = torch.zeros_like(moving)
         masks.append(moving.reshape(depth_a.shape))

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from nicepipe.pipeline import losses, poses
-from nicepipe.pipeline.camera import Camera, concat_rays
+from nicepipe.pipeline.camera import Camera, concat_rays, pixels_seen
 from nicepipe.pipeline.config import MappingConfig
 from nicepipe.pipeline.free_space import moving_pixels
 from nicepipe.pipeline.grids import FeatureGrid
@@ -51,16 +51,8 @@ def frustum_mask(grid: FeatureGrid, camera: Camera, c2w: np.ndarray, depth: Tens
     """bool (V,): grid vertices that project into the image with a valid depth there and lie at
     most ``margin`` metres behind it (in front of the surface counts as inside)."""
     verts = grid.vertex_positions().detach()
-    R = torch.as_tensor(c2w[:3, :3], dtype=torch.float32, device=verts.device)
-    t = torch.as_tensor(c2w[:3, 3], dtype=torch.float32, device=verts.device)
-    cam = (verts - t) @ R
-    z = cam[:, 2]
-    zs = torch.where(z > 1e-6, z, torch.ones_like(z))
-    u = torch.round(camera.fx * cam[:, 0] / zs + camera.cx).to(torch.int64)
-    v = torch.round(camera.fy * cam[:, 1] / zs + camera.cy).to(torch.int64)
-    inside = (z > 1e-6) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-    d = torch.zeros_like(z)
-    d[inside] = depth.to(verts.device)[v[inside], u[inside]]
+    pose = torch.as_tensor(c2w, dtype=torch.float32, device=verts.device)
+    z, inside, d = pixels_seen(camera, verts, pose, depth)
     return inside & (d > 0) & (z <= d + margin)
 
 
