@@ -202,4 +202,10 @@ def test_killed_ingest_leaves_no_h5(tmp_path):
     assert not (out_dir / "fr1_big.h5").exists()
     assert list(out_dir.glob("*.h5")) == []
     assert all(p.name.startswith(".") and p.name.endswith(".partial") for p in out_dir.iterdir())
+    # the next write of that output removes what the killed writer left (its pid is gone)
+    from nicepipe.atomic import remove_stale_partials
+
+    left = list(out_dir.glob(".fr1_big.h5.*.partial"))
+    assert left and remove_stale_partials(out_dir / "fr1_big.h5") == left
+    assert not list(out_dir.iterdir())
     shutil.rmtree(ws)
