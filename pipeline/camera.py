@@ -208,4 +208,3 @@ def pixels_seen(camera: Camera, points: torch.Tensor, c2w: torch.Tensor, depth: 
     seen = torch.zeros_like(z)
     seen[inside] = depth.to(z.device)[v[inside], u[inside]]
     return z, inside, seen
-

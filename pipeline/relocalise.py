@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from scipy.spatial import cKDTree
 
 from nicepipe.o3d import open3d
@@ -40,12 +39,6 @@ class Relocalisation:
     c2w: np.ndarray
     fitness: float
     rmse: float
-
-
-def _cloud(o3d, points: np.ndarray):  # noqa: ANN001, ANN202 - open3d module and PointCloud
-    cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
-    return cloud
 
 
 def relocalise(
@@ -69,8 +62,8 @@ def relocalise(
     target_points = [p for p in target_points if len(p)]
     if len(source_points) == 0 or not target_points:
         return None
-    source_full = _cloud(o3d, source_points)
-    target_full = _cloud(o3d, np.concatenate(target_points))
+    source_full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source_points))
+    target_full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(target_points)))
     pose = np.array(start, dtype=np.float64)
     fitness = rmse = None
     for voxel, distance in SCALES:

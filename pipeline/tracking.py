@@ -119,7 +119,7 @@ class _PixelDraw:
         self.frame, self.config, self.generator = frame, config, generator
         self.u, self.v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
         self.rejected: list[float] = []
-        self.last_rejected = np.zeros((0, 2), dtype=np.int64)
+        self._last: tuple[Tensor, Tensor, Tensor] | None = None  # u, v, keep of the last record
 
     def at(self, it: int) -> tuple[Tensor, Tensor]:
         if self.config.resample_pixels and it > 0:
@@ -129,8 +129,15 @@ class _PixelDraw:
     def record(self, keep: Tensor) -> None:
         """Note which of the current pixels the outlier test dropped."""
         self.rejected.append(1.0 - float(keep.float().mean()))
-        drop = ~keep
-        self.last_rejected = torch.stack([self.u[drop], self.v[drop]], dim=1).cpu().numpy()
+        self._last = (self.u, self.v, keep)
+
+    @property
+    def last_rejected(self) -> np.ndarray:
+        """(K, 2) int (u, v): the pixels the last recorded iteration dropped (built once, at the end)."""
+        if self._last is None:
+            return np.zeros((0, 2), dtype=np.int64)
+        u, v, keep = self._last
+        return torch.stack([u[~keep], v[~keep]], dim=1).cpu().numpy()
 
     def mean_rejected(self) -> float:
         return float(np.mean(self.rejected)) if self.rejected else 0.0
