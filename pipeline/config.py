@@ -95,8 +95,11 @@ class TrackingConfig:
     (``pipeline/free_space.py``); the 10x-median test then handles what is left"""
     moving_margin: float = 0.1
     """how far in front (metres, plus 2 % of the depth) counts as a free-space violation"""
-    moving_keyframes: int = 3
-    """how many of the latest keyframes the free-space test compares with"""
+    moving_keyframes: int = 6
+    """how many of the latest keyframes the free-space test compares with (an object that moves
+    with the camera hides the same background from the most recent ones; measured on the
+    dynamic synthetic rooms, seeds 0-2: 3 keyframes found 67-99 % of the object's pixels, 6
+    found 84-100 %)"""
     min_valid_depth: float = 0.02
     """fraction of valid depth pixels below which a frame is not tracked (pose predicted, warned)"""
     blowup_factor: float = 20.0
@@ -148,6 +151,10 @@ class MappingConfig:
     fitted, as in the paper"""
     moving_margin: float = 0.1
     """how far in front (metres, plus 2 % of the depth) counts as a free-space violation"""
+    moving_keyframes: int = 3
+    """the latest keyframes outside the window that the test also compares with (references
+    only, not fitted): an object moving with the camera hides the same background in every
+    window frame, and only older views saw behind it"""
 
 
 @dataclass(frozen=True)

@@ -79,11 +79,13 @@ def map_window(
     optimise_poses: list[int] = (),
     frustum: dict[str, Tensor] | None = None,
     perturb: bool = False,
+    references: list[tuple[Tensor, np.ndarray]] = (),
 ) -> MappingResult:
     """Optimise ``scene`` over ``window`` (the last entry is the current frame).
 
     ``window_poses`` maps frame index -> c2w; poses of ``optimise_poses`` are refined in the
     bundle-adjustment stage. ``frustum``: per grid level a trainable-vertex mask (None: all).
+    ``references``: more (depth, c2w) views for the moving-pixel test only (not fitted).
     """
     start = time.perf_counter()
     device = scene.device
@@ -119,8 +121,14 @@ def map_window(
     # the depth images pixels are drawn from: with reject_moving, moving pixels read as no depth
     sample_depth = {frame.index: frame.depth for frame in window}
     rejected = {}
-    if config.reject_moving and len(window) > 1:
-        masks = moving_pixels(camera, [f.depth for f in window], [window_poses[f.index] for f in window], config.moving_margin)
+    if config.reject_moving and len(window) + len(references) > 1:
+        masks = moving_pixels(
+            camera,
+            [f.depth for f in window] + [d for d, _ in references],
+            [window_poses[f.index] for f in window] + [c for _, c in references],
+            config.moving_margin,
+            which=list(range(len(window))),
+        )
         for frame, moving in zip(window, masks):
             sample_depth[frame.index] = torch.where(moving, torch.zeros_like(frame.depth), frame.depth)
             rejected[frame.index] = int(moving.sum())

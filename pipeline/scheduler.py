@@ -272,6 +272,10 @@ class Scheduler:
                 level: frustum_mask(getattr(self.scene.grids, level), self.camera, self.poses[j], frame.depth, cfg.frustum_depth_margin)
                 for level in ("middle", "fine", "color")
             }
+        references = []
+        if cfg.reject_moving and cfg.moving_keyframes > 0:
+            older = [k for k in self.keyframes.indices if k not in window_ids][-cfg.moving_keyframes :]
+            references = [(self.frame(k).depth, self.poses[k]) for k in older]
         result = map_window(
             self.scene, self.camera, window, {k: self.poses[k] for k in window_ids}, cfg, self.config.sampling, self.generator,
             iters=cfg.first_iters if first else cfg.iters,
@@ -279,6 +283,7 @@ class Scheduler:
             optimise_poses=[k for k in window_ids if k != 0],
             frustum=masks,
             perturb=self.config.perturb,
+            references=references,
         )
         for k, c2w in result.poses.items():
             self.poses[k] = c2w

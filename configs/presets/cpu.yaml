@@ -1,7 +1,7 @@
 # A CPU budget per dataset: fewer pixels and iterations than the paper (the default on the CPU).
 # Tracking takes Levenberg-Marquardt steps on the paper's loss instead of Adam's (tracking.optimizer;
 # measured on the 36 real TUM fr1/xyz frames with this preset before the free-space test: ATE
-# 1.96 cm with lm, 6.58 cm with adam at lr 3e-3; with it, 1.10 cm with lm). The mid-grid rate
+# 1.96 cm with lm, 6.58 cm with adam at lr 3e-3; with it, 1.06 cm with lm). The mid-grid rate
 # suits nicepipe's pretrained decoders (see test.yaml).
 all:
   tracking: {optimizer: lm, iters: 10, pixels: 200}

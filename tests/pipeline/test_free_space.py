@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from nicepipe.pipeline.camera import Camera
-from nicepipe.pipeline.free_space import moving_pixels
+from nicepipe.pipeline.free_space import moving_pixels, nearest_depth
 
 CAM = Camera(40, 30, 30.0, 30.0, 19.5, 14.5)
 
@@ -48,3 +48,22 @@ def test_which_returns_masks_for_the_named_frames_only():
     obj[0:5, 0:5] = 1.0
     masks = moving_pixels(CAM, [obj, wall, wall], [_pose()] * 3, 0.1, which=[0])
     assert len(masks) == 1 and masks[0].sum() == 25
+
+
+def test_an_occluding_edge_one_pixel_off_is_not_motion():
+    """A pose error of a pixel at a depth edge lands the foreground on the background behind it:
+    flagged with the exact projection, not with the neighbourhood's nearest depth."""
+    seen = torch.full((30, 40), 3.0)
+    seen[:, :20] = 1.0  # a box edge at column 20
+    shifted = torch.full((30, 40), 3.0)
+    shifted[:, :21] = 1.0  # the same view one pixel off (the pose error)
+    exact = moving_pixels(CAM, [shifted, seen], [_pose(), _pose()], 0.1, which=[0], edge_radius=0)[0]
+    assert exact[:, 20].all() and exact.sum() == 30
+    assert not moving_pixels(CAM, [shifted, seen], [_pose(), _pose()], 0.1, which=[0], edge_radius=1)[0].any()
+
+
+def test_nearest_depth_ignores_invalid_pixels():
+    depth = torch.tensor([[0.0, 2.0, 3.0], [4.0, 0.0, 6.0], [7.0, 8.0, 0.0]])
+    assert torch.equal(nearest_depth(depth, 1), torch.tensor([[2.0, 2.0, 2.0], [2.0, 2.0, 2.0], [4.0, 4.0, 6.0]]))
+    assert torch.equal(nearest_depth(torch.zeros(3, 3), 1), torch.zeros(3, 3))
+    assert nearest_depth(depth, 0) is depth
