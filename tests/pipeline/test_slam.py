@@ -153,8 +153,9 @@ def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
     """Frames 16-59 dropped (1.5 s; the camera moves 70 cm in the gap): the gap is logged on the
     first frame after it, which starts from ICP against the earlier frames and is tracked with
     ``gap_iters_factor`` times the iterations, and the frames after it are as accurate as those
-    before. Measured (seed 3, 2 threads): ATE 1.6 cm, frames after the gap 1.1-3.6 cm from the truth
-    (unaligned); starting from the last pose instead (``tracking.gap_start=last``) loses track: ATE 75 cm."""
+    before. Measured (seed 3): ATE 1.34 cm on 1 thread (as here), frames after the gap 2.0-4.6 cm
+    from the truth (unaligned), 2.62 cm on 2 threads; starting from the last pose instead
+    (``tracking.gap_start=last``, session 3) lost track: ATE 75 cm."""
     seq_path = make_sequence(tmp_path, "room", 72, layout="cofusion", seed=3, drop=(16, 60))
     run = tmp_path / "run"
     run_slam(seq_path, run)
