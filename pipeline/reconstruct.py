@@ -147,6 +147,7 @@ def reconstruct(
             "torch": torch.__version__,
             "python": platform.python_version(),
             "device": str(device),
+            "threads": torch.get_num_threads(),  # CPU results are bit-identical only at the same count
         }
         write_text_atomic(run_dir / "run.json", json.dumps(meta, indent=2))
         write_text_atomic(log_path, "")

@@ -18,17 +18,19 @@ from nicepipe.errors import NicepipeError
 @click.option("--frames", help="START:STOP[:STEP] of the sequence's frames.")
 @click.option("--resume", is_flag=True, help="Continue the run named by --run (or the latest) from its last checkpoint.")
 @click.option("--seed", type=int, default=None, help="The run's seed (default: the config's).")
+@click.option(
+    "--threads", type=int, default=None,
+    help="torch CPU threads (default: torch's, or the run's own with --resume); results are bit-identical only at the same count.",
+)
 @click.pass_obj
-def reconstruct(obj, sequence, config_file, overrides, preset, run_name, frames, resume, seed) -> None:  # noqa: ANN001
+def reconstruct(obj, sequence, config_file, overrides, preset, run_name, frames, resume, seed, threads) -> None:  # noqa: ANN001
     """Track and map SEQUENCE (name, dataset/scene or .h5 path; default: the most recent)."""
     import json
 
-    from nicepipe.datasets.store import Sequence
     from nicepipe.pipeline import workspace as ws
-    from nicepipe.pipeline.config import load_run_config
-    from nicepipe.pipeline.reconstruct import default_run_name, parse_frames
-    from nicepipe.pipeline.reconstruct import reconstruct as run_reconstruct
 
+    if threads is not None and threads < 1:
+        raise NicepipeError(f"--threads {threads}: need at least 1")
     if resume:
         if config_file or overrides or preset or frames or seed is not None:
             raise NicepipeError("--resume continues with the run's saved config: do not combine it with --config, --set, --preset, --frames or --seed")
@@ -36,8 +38,18 @@ def reconstruct(obj, sequence, config_file, overrides, preset, run_name, frames,
         meta_path = run_dir / "run.json"
         if not meta_path.is_file():
             raise NicepipeError(f"run {run_dir} has no run.json; it cannot be resumed")
-        seq_path = Path(json.loads(meta_path.read_text())["sequence"])
-        summary = run_reconstruct(seq_path, run_dir, None, resume=True)
+        meta = json.loads(meta_path.read_text())
+        set_threads(threads if threads is not None else meta.get("threads"))
+    else:
+        set_threads(threads)
+    # imported after the thread count is set: the model code starts torch's worker threads
+    from nicepipe.datasets.store import Sequence
+    from nicepipe.pipeline.config import load_run_config
+    from nicepipe.pipeline.reconstruct import default_run_name, parse_frames
+    from nicepipe.pipeline.reconstruct import reconstruct as run_reconstruct
+
+    if resume:
+        summary = run_reconstruct(Path(meta["sequence"]), run_dir, None, resume=True)
     else:
         seq_path = ws.find_sequence(obj.workspace, sequence)
         with Sequence(seq_path) as seq:
@@ -54,3 +66,11 @@ def reconstruct(obj, sequence, config_file, overrides, preset, run_name, frames,
     ate = "" if summary.ate_cm is None else f", ATE RMSE {summary.ate_cm:.2f} cm against the sequence's poses"
     warn = f", {summary.warnings} warnings (see log.jsonl)" if summary.warnings else ""
     click.echo(f"run {summary.run_dir}: {summary.frames} frames in {summary.seconds:.1f} s{ate}{warn}")
+
+
+def set_threads(threads: int | None) -> None:
+    """torch's intra-op thread count (None: leave torch's choice)."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(int(threads))

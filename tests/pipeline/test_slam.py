@@ -82,6 +82,7 @@ def test_end_to_end_accuracy_outputs_and_schedule(static_run, static_seq):
     assert [r["mapped"] for r in rows] == [j == 0 or j % every == 0 or j == 39 for j in range(40)]
     assert all(r["tracked"] for r in rows[1:])
     assert (static_run / "config.yaml").is_file() and list((static_run / "checkpoints").glob("frame_*.pt"))
+    assert json.loads((static_run / "run.json").read_text())["threads"] == torch.get_num_threads()  # results depend on it
 
 
 def run_bound(run: Path) -> str:
@@ -219,4 +220,6 @@ def test_bad_input_is_one_clear_line(nicepipe, tmp_path, workspace):
     assert res.exit_code == 1 and "unknown config key mapping.iter" in res.stderr
     res = nicepipe("reconstruct", str(seq_path), "--preset", "test", "--set", "tracking.iters=many")
     assert res.exit_code == 1 and "tracking.iters: expected an integer" in res.stderr
+    res = nicepipe("reconstruct", str(seq_path), "--preset", "test", "--threads", "0")
+    assert res.exit_code == 1 and "--threads 0" in res.stderr and res.stderr.count("\n") == 1
     assert not list((workspace / "runs").glob("*/trajectory.txt"))
