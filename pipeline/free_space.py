@@ -51,7 +51,7 @@ def moving_pixels(
     directions = torch.as_tensor(camera_directions(camera, u.reshape(-1), v.reshape(-1)), dtype=torch.float32, device=device)
     poses = [torch.as_tensor(np.asarray(c, dtype=np.float64), dtype=torch.float32, device=device) for c in c2ws]
     radius = max(1, round(camera.width / 80)) if edge_radius is None else edge_radius
-    nearest = [nearest_depth(d, radius) for d in depths]
+    nearest: dict[int, Tensor] = {}  # filled for the frames used as references only
     masks = []
     for a in range(len(depths)) if which is None else which:
         depth_a = depths[a]
@@ -59,10 +59,12 @@ def moving_pixels(
         valid = d > 0
         points = (directions * d[:, None]) @ poses[a][:3, :3].T + poses[a][:3, 3]  # world
         moving = torch.zeros_like(valid)
-        for b, depth_b in enumerate(nearest):
+        for b in range(len(depths)):
             if b == a:
                 continue
-            z, inside, seen = pixels_seen(camera, points, poses[b], depth_b)
+            if b not in nearest:
+                nearest[b] = nearest_depth(depths[b], radius)
+            z, inside, seen = pixels_seen(camera, points, poses[b], nearest[b])
             moving |= valid & inside & (seen > 0) & (z < seen - margin - 0.02 * seen)
         if moving.sum() > max_fraction * max(int(valid.sum()), 1):
             moving = torch.zeros_like(moving)
@@ -75,6 +77,8 @@ def nearest_depth(depth: Tensor, radius: int) -> Tensor:
     if radius <= 0:
         return depth
     far = torch.where(depth > 0, depth, torch.full_like(depth, float("inf")))
-    near = -F.max_pool2d(-far[None, None], 2 * radius + 1, stride=1, padding=radius)[0, 0]
+    k = 2 * radius + 1
+    # the square's minimum is the minimum of row minima: two 1-D pools instead of one k x k
+    near = -F.max_pool2d(-far[None, None], (1, k), stride=1, padding=(0, radius))
+    near = -F.max_pool2d(-near, (k, 1), stride=1, padding=(radius, 0))[0, 0]
     return torch.where(torch.isfinite(near), near, torch.zeros_like(near))
-
