@@ -13,7 +13,10 @@ The fixed protocol (issue 3), seeded and the same for every weights folder:
   a separate labelled pool (half uniform, half within 5 cm of the surfaces), BCE on sigma(10 logit).
 * Schedule: mid alone, IoU after 200 ("short") and 800 ("standard") iterations; then mid + fine
   (residual) together for 800 more, IoU after 200 and 800 of them; coarse alone at its own voxel
-  size (enlarged bound, as at run time) after 200 and 800.
+  size (enlarged bound, as at run time) after 200 and 800. Mid + fine continue the mid fit's Adam
+  (mid features keep their moments, fine features join), as run-time mapping's one optimiser
+  spans its stages; a fresh Adam would first move every converged mid feature by about the
+  learning rate.
 * Baseline: the same with randomly initialised frozen decoders of the same architecture.
 * Zero-residual error: max |f²(p, [φ¹, 0])| over the room's uniform test points with mid
   features taken from the fitted mid grid, from N(0, 0.01²) (its initialisation) and from
@@ -163,11 +166,10 @@ class _Field:
 
 
 @flush_denormals()
-def _fit(fit: _Field, labels: Tensor, stage: str, params: list[Tensor], iters: int, short: int, batch: int, lr: float,
+def _fit(fit: _Field, labels: Tensor, stage: str, opt: torch.optim.Adam, iters: int, short: int, batch: int,
          generator: torch.Generator, on_budget) -> None:  # noqa: ANN001
-    """Adam on ``params`` for ``iters`` steps of ``batch`` random pool points; ``on_budget(step)``
-    is called after ``short`` and after ``iters`` steps."""
-    opt = torch.optim.Adam(params, lr=lr)
+    """``iters`` steps of ``opt`` on ``batch`` random pool points; ``on_budget(step)`` is called
+    after ``short`` and after ``iters`` steps."""
     n = labels.shape[0]
     target = labels.to(torch.float32)
     for step in range(1, iters + 1):
@@ -210,11 +212,20 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
             bar.update(1)
         return cb
 
-    plan = {"middle": [grids.middle.features], "fine": [grids.middle.features, grids.fine.features], "coarse": [grids.coarse.features]}
-    for stage, params in ((s, plan[s]) for s in stages):
+    # mid + fine continue the mid fit's optimiser with the fine features added (the mid features
+    # keep their Adam moments), as run-time mapping's one Adam spans its stages
+    mid_opt = torch.optim.Adam([grids.middle.features], lr=p.lr)
+    for stage in stages:
+        if stage == "coarse":
+            opt, params = torch.optim.Adam([grids.coarse.features], lr=p.lr), [grids.coarse.features]
+        elif stage == "middle":
+            opt, params = mid_opt, [grids.middle.features]
+        else:
+            mid_opt.add_param_group({"params": [grids.fine.features]})
+            opt, params = mid_opt, [grids.middle.features, grids.fine.features]
         for t in params:
             t.requires_grad_(True)
-        _fit(fit, pool.occupied, stage, params, p.standard_iters, p.short_iters, p.batch, p.lr, gen, record(stage))
+        _fit(fit, pool.occupied, stage, opt, p.standard_iters, p.short_iters, p.batch, gen, record(stage))
         for t in params:
             t.requires_grad_(False)
 

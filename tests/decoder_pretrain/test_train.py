@@ -213,3 +213,44 @@ def test_exact_residual_is_zero_for_a_zero_fine_feature_and_still_learns(pools, 
     assert zero.abs().max().item() == 0.0
     assert fine(points, torch.cat([mid, torch.randn(2000, 32, generator=gen)], dim=1)).abs().max() > 0
     assert json.loads((tmp_path / "out" / "pretrain.json").read_text())["levels"]["fine"]["metrics"]["zero_residual_max"] == 0.0
+
+
+def test_held_out_points_teach_the_decoder_and_never_reach_the_grid(pools):
+    """With ``held_out_points``, a crop's labelled points split into the grid's and the decoder's:
+    one step moves the grid as Adam's first step on the fitted batch's gradient and the decoder as
+    its first step on the held-out batch's gradient (Adam's first update is lr * g / (|g| + eps))."""
+    from nicepipe.decoder_pretrain.fit_phase import FitPhase, _generator
+    from nicepipe.decoder_pretrain.train import occupancy_bce
+    from nicepipe.pipeline.decoders import OccupancyDecoder
+
+    pool, _ = pools
+    s = FitPhaseSettings(steps=2, slots=1, batch=256, region_points=1200, held_out_points=600, grid_life=10, decoder_lr=1e-3)
+    decoder = OccupancyDecoder("middle", generator=torch.Generator().manual_seed(3))
+    phase = FitPhase("middle", decoder, s, {"middle": 0.32}, (2.24, 2.24, 3.2), pool, DataConfig(pool_rooms=2, surface_points=3000),
+                     seed=0, level_index=1)
+    slot = phase.slots[0]
+    assert slot.points.shape == (1200, 3) and slot.held_points.shape == (600, 3)
+    fitted = {tuple(p) for p in slot.points.tolist()}
+    assert not any(tuple(p) in fitted for p in slot.held_points.tolist())
+
+    gen = _generator(0, 1, 0xF19, 0)
+    idx = torch.randint(0, 1200, (256,), generator=gen)
+    hidx = torch.randint(0, 600, (256,), generator=gen)
+    grid = slot.grids["middle"].features
+    before_grid, before_dec = grid.detach().clone(), [p.detach().clone() for p in decoder.parameters()]
+
+    def grads(points, labels):
+        loss = occupancy_bce(phase.logits(slot, points, with_fine=True), labels)
+        return torch.autograd.grad(loss, [grid, *decoder.parameters()])
+
+    g_fit, g_held = grads(slot.points[idx], slot.labels[idx]), grads(slot.held_points[hidx], slot.held_labels[hidx])
+    out = phase.step(0, occupancy_bce)
+    assert "held_bce" in out
+
+    def first_adam(before, g, lr):
+        return before - lr * g / (g.abs() + 1e-8)
+
+    assert torch.allclose(grid.detach(), first_adam(before_grid, g_fit[0], s.grid_lr), atol=1e-6)
+    for p, b, gh, gf in zip(decoder.parameters(), before_dec, g_held[1:], g_fit[1:]):
+        assert torch.allclose(p.detach(), first_adam(b, gh, s.decoder_lr), atol=1e-7)
+    assert not all(torch.allclose(first_adam(b, gh, 1.0), first_adam(b, gf, 1.0)) for b, gh, gf in zip(before_dec, g_held[1:], g_fit[1:]))
