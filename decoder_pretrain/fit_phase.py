@@ -24,10 +24,15 @@ every converged mid feature by about its learning rate on its first step.
 With ``held_out_points`` the decoder's loss is taken on labelled points of the crop that the grid
 is never fitted to: the decoder is then rewarded for what a fitted grid predicts *between* the
 points it was fitted to (``decoders eval`` tests on such points), not for helping the grid
-memorise them. Measured on the mid level (``decoders eval``'s mid figures, continuing from
-earlier weights): 40k fitted points per crop and no held-out points, 200-step / 800-step IoU
-0.940 / 0.957, near-surface 0.872; 200k fitted points: 0.953 / 0.969, 0.896; plus 100k held-out
-points: 0.959 / 0.970, 0.901.
+memorise them.
+
+Measured here with ``decoders eval``'s mid figures (200-step / 800-step uniform IoU, 800-step
+near-surface IoU; random decoders 0.872 / 0.916, 0.825), continuing the earlier shipped mid
+decoder (40k fitted points per crop, no held-out points: 0.940 / 0.957, 0.872): 4000 more steps
+with 200k fitted points per crop 0.955 / 0.969, 0.896 (a fitted grid generalises from denser
+points; with 40k the crop grid memorises them); 4000 more with grid life 200 0.956 / 0.970,
+0.900; 4000 more with 100k held-out points 0.959 / 0.970, 0.901 (from the earlier weights
+directly: 0.956 / 0.969, 0.897 with held-out points, 0.955 / 0.969, 0.896 without).
 
 The phase is deterministic for a seed and checkpoints everything (decoder, optimisers, slots), so
 a resumed run equals an uninterrupted one.
@@ -72,6 +77,9 @@ class FitPhaseSettings:
     """Fine level: mid-only updates of a new slot before the fine grid and decoder join."""
     near_radius: float = 0.05
     """Near-surface labelled points lie within this distance of a surface (m)."""
+    fresh_fine_optimizer: bool = False
+    """Fine level: give mid + fine a fresh Adam when the warm-up ends (how the weights shipped
+    before held-out points were trained) instead of continuing the mid one, as mapping does."""
     held_out_points: int = 0
     """0: the decoder learns from the batch that updates the grid. > 0: each crop also gets this
     many labelled points the grid never fits, and the decoder learns from a batch of those — it
@@ -169,6 +177,8 @@ class FitPhase:
         idx = torch.randint(0, slot.points.shape[0], (s.batch,), generator=gen).to(self.device)
         points, labels = slot.points[idx], slot.labels[idx]
         warm = self.level == "fine" and slot.age < s.mid_warmup
+        if self.level == "fine" and slot.age == s.mid_warmup and s.fresh_fine_optimizer:
+            slot.optimizer = torch.optim.Adam([g.features for g in slot.grids.values()], lr=s.grid_lr)
         t = step / max(1, s.steps - 1)
         for group in self.optimizer.param_groups:
             group["lr"] = s.decoder_lr * (s.final_lr_fraction + (1 - s.final_lr_fraction) * 0.5 * (1 + math.cos(math.pi * t)))

@@ -103,22 +103,42 @@ class LevelSettings:
 def default_levels() -> dict[str, LevelSettings]:
     """The shipped settings: a short encoder phase, then the grid-fitting phase, which measured
     here is what makes the decoders a fast prior (see :mod:`~nicepipe.decoder_pretrain.fit_phase`).
-    Mid and fine crops carry 200k fitted points (the density of ``decoders eval``'s fitting pool)
-    and 100k held-out points the decoder learns from. The coarse level keeps the settings its
-    shipped weights were trained with: neither denser crops nor held-out points nor a start
-    from random weights made it a better 200-step prior than a random decoder (measured)."""
+    About 20 minutes for all three levels on this 2-core machine. :func:`held_out_levels` is a
+    better prior by ``decoders eval`` but not what SLAM was tuned and tested with."""
     return {
         "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=200, batch=8,
                                 fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=400, decoder_lr=2e-3)),
         "middle": LevelSettings(0.32, (16, 16, 12), 2, iterations=400, batch=4,
-                                fit=FitPhaseSettings(steps=12_000, slots=16, batch=10_000, region_points=200_000,
-                                                     held_out_points=100_000, grid_life=200, decoder_lr=2e-3)),
+                                fit=FitPhaseSettings(steps=5000, slots=16, batch=10_000, grid_life=400, decoder_lr=2e-3)),
         # 2.56 m x 2.56 m x 3.2 m: exactly 8 x 8 x 10 mid voxels, so the mid grid of a crop aligns
         "fine": LevelSettings(0.16, (17, 17, 21), 2, iterations=300, batch=4, reg_weight=100.0,
-                              fit=FitPhaseSettings(steps=6000, slots=8, batch=10_000, region_points=200_000,
-                                                   held_out_points=100_000, grid_life=600, mid_warmup=200,
-                                                   decoder_lr=1e-2)),
+                              fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=600, mid_warmup=300,
+                                                   decoder_lr=2e-3, fresh_fine_optimizer=True)),
     }
+
+
+def held_out_levels() -> dict[str, LevelSettings]:
+    """``pretrain --recipe held-out``: mid and fine crops carry 200k fitted points (the density of
+    ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from, more
+    fitting steps, and the fine level continues the mid optimiser as mapping does (about 36
+    minutes here). By ``decoders eval`` a better prior than the shipped weights (README); with them
+    SLAM on the 40-frame test room of seed 0 ended 3.66 cm off instead of 1.30 cm (seeds 1 and 2:
+    1.52 and about 1 cm, as before), so they are not shipped. The coarse level is the shipped one:
+    neither denser crops nor held-out points nor a start from random weights made it a better
+    200-step prior than a random decoder (measured)."""
+    levels = default_levels()
+    return {
+        "coarse": levels["coarse"],
+        "middle": replace(levels["middle"], fit=FitPhaseSettings(steps=12_000, slots=16, batch=10_000, region_points=200_000,
+                                                                 held_out_points=100_000, grid_life=200, decoder_lr=2e-3)),
+        "fine": replace(levels["fine"], fit=FitPhaseSettings(steps=6000, slots=8, batch=10_000, region_points=200_000,
+                                                             held_out_points=100_000, grid_life=600, mid_warmup=200,
+                                                             decoder_lr=1e-2)),
+    }
+
+
+RECIPES = {"shipped": default_levels, "held-out": held_out_levels}
+"""``nicepipe pretrain --recipe``: named level settings."""
 
 
 @dataclass(frozen=True)

@@ -32,19 +32,22 @@ def default_out_dir(workspace: Path) -> Path:
 @click.option("--resume", is_flag=True, help="Continue from the last checkpoint of each level.")
 @click.option("--rooms", type=int, default=None, help="Procedural rooms in the training pool (default 32).")
 @click.option("--threads", type=int, default=None, help="torch CPU threads (default: min(2, CPU count)).")
+@click.option("--recipe", type=click.Choice(["shipped", "held-out"]), default="shipped", show_default=True,
+              help="Level settings: those of the shipped weights, or held-out points for the decoder (a better "
+                   "prior by `decoders eval`, not what SLAM was tested with; README).")
 @click.pass_obj
-def pretrain(obj, level, iters, out, seed, resume, rooms, threads) -> None:  # noqa: ANN001
+def pretrain(obj, level, iters, out, seed, resume, rooms, threads, recipe) -> None:  # noqa: ANN001
     """Pretrain the coarse, mid and fine occupancy decoders (ConvONet on procedural rooms)."""
     from dataclasses import replace
 
     import torch
 
-    from nicepipe.decoder_pretrain.train import TrainConfig, pretrain as run_pretrain
+    from nicepipe.decoder_pretrain.train import RECIPES, TrainConfig, pretrain as run_pretrain
     from nicepipe.errors import NicepipeError
     from nicepipe.pipeline.workspace import ensure_writable_dir
 
     torch.set_num_threads(threads if threads is not None else max(1, min(2, os.cpu_count() or 1)))
-    config = TrainConfig(seed=seed)
+    config = TrainConfig(seed=seed, levels=RECIPES[recipe]())
     if iters is not None:
         config = config.with_iterations(iters)
     if rooms is not None:

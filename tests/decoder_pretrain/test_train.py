@@ -254,3 +254,31 @@ def test_held_out_points_teach_the_decoder_and_never_reach_the_grid(pools):
     for p, b, gh, gf in zip(decoder.parameters(), before_dec, g_held[1:], g_fit[1:]):
         assert torch.allclose(p.detach(), first_adam(b, gh, s.decoder_lr), atol=1e-7)
     assert not all(torch.allclose(first_adam(b, gh, 1.0), first_adam(b, gf, 1.0)) for b, gh, gf in zip(before_dec, g_held[1:], g_fit[1:]))
+
+
+@pytest.mark.parametrize("fresh", [False, True])
+def test_fine_stage_continues_the_mid_optimiser_unless_asked(pools, fresh):
+    """After the mid-only warm-up the fine level's mid features keep their Adam moments, as in
+    run-time mapping (one Adam across the stages); ``fresh_fine_optimizer`` restarts them."""
+    from nicepipe.decoder_pretrain.fit_phase import FitPhase
+    from nicepipe.decoder_pretrain.train import RECIPES, occupancy_bce, project_exact_residual
+    from nicepipe.pipeline.decoders import OccupancyDecoder
+
+    pool, _ = pools
+    s = FitPhaseSettings(steps=4, slots=1, batch=256, region_points=1000, grid_life=10, mid_warmup=2, fresh_fine_optimizer=fresh)
+    middle = OccupancyDecoder("middle", generator=torch.Generator().manual_seed(1)).requires_grad_(False)
+    fine = OccupancyDecoder("fine", generator=torch.Generator().manual_seed(2))
+    project_exact_residual(fine)
+    phase = FitPhase("fine", fine, s, {"middle": 0.32, "fine": 0.16}, (1.28, 1.28, 3.2), pool,
+                     DataConfig(pool_rooms=2, surface_points=3000), seed=0, level_index=2, middle=middle)
+    for step in (0, 1):
+        phase.step(step, occupancy_bce, project_exact_residual)
+    slot = phase.slots[0]
+    opt, mid = slot.optimizer, slot.grids["middle"].features
+    assert int(opt.state[mid]["step"]) == 2 and slot.grids["fine"].features not in opt.state
+    phase.step(2, occupancy_bce, project_exact_residual)
+    assert (phase.slots[0].optimizer is opt) is not fresh
+    assert int(phase.slots[0].optimizer.state[mid]["step"]) == (1 if fresh else 3)
+    # the shipped recipe was trained with a fresh optimiser, the held-out recipe continues it
+    assert RECIPES["shipped"]()["fine"].fit.fresh_fine_optimizer and not RECIPES["held-out"]()["fine"].fit.fresh_fine_optimizer
+    assert RECIPES["held-out"]()["coarse"] == RECIPES["shipped"]()["coarse"]
