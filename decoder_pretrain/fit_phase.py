@@ -19,7 +19,8 @@ decoder for ``mid_warmup`` steps, as mapping does (paper Sec. 3.4, staged optimi
 + fine together while the fine decoder learns, with the same optimiser: the mid features keep
 their Adam moments and the fine ones start theirs, as in run-time mapping, where one Adam spans
 the stages (:func:`nicepipe.pipeline.mapping.map_window`). A fresh optimiser there would move
-every converged mid feature by about its learning rate on its first step.
+every converged mid feature by about its learning rate on its first step; the shipped weights
+were trained that way (``fresh_fine_optimizer``, kept so that the default recipe reproduces them).
 
 With ``held_out_points`` the decoder's loss is taken on labelled points of the crop that the grid
 is never fitted to: the decoder is then rewarded for what a fitted grid predicts *between* the
@@ -145,6 +146,7 @@ class FitPhase:
         grids = {name: FeatureGrid(bound, voxel, 32, "zero" if name == "fine" else "normal", 0.01, gen).to(self.device)
                  for name, voxel in self.voxels.items()}
         params = [g.features for g in grids.values()]
+
         def tensor(a: np.ndarray) -> Tensor:
             return torch.from_numpy(a.astype(np.float32)).to(self.device)
 
@@ -202,8 +204,8 @@ class FitPhase:
             out["reg"] = float(reg.detach())
         loss.backward()
         if grid_grads is not None:
-            for t, g in zip(grid_params, grid_grads):
-                t.grad = g
+            for param, grad in zip(grid_params, grid_grads):
+                param.grad = grad
         slot.optimizer.step()
         if warm:
             slot.grids["fine"].features.grad = None

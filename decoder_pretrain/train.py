@@ -122,8 +122,8 @@ def held_out_levels() -> dict[str, LevelSettings]:
     ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from, more
     fitting steps, and the fine level continues the mid optimiser as mapping does (about 36
     minutes here). By ``decoders eval`` a better prior than the shipped weights (README); with them
-    SLAM on the 40-frame test room of seed 0 ended 3.66 cm off instead of 1.30 cm (seeds 1 and 2:
-    1.52 and about 1 cm, as before), so they are not shipped. The coarse level is the shipped one:
+    SLAM on the 40-frame test rooms of seeds 0 / 1 / 2 ended 3.66 / 1.52 / 1.39 cm off instead of
+    1.30 / 1.30 / 0.96 cm, so they are not shipped. The coarse level is the shipped one:
     neither denser crops nor held-out points nor a start from random weights made it a better
     200-step prior than a random decoder (measured)."""
     levels = default_levels()
