@@ -217,12 +217,12 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
     mid_opt = torch.optim.Adam([grids.middle.features], lr=p.lr)
     for stage in stages:
         if stage == "coarse":
-            opt, params = torch.optim.Adam([grids.coarse.features], lr=p.lr), [grids.coarse.features]
-        elif stage == "middle":
-            opt, params = mid_opt, [grids.middle.features]
+            opt = torch.optim.Adam([grids.coarse.features], lr=p.lr)
         else:
-            mid_opt.add_param_group({"params": [grids.fine.features]})
-            opt, params = mid_opt, [grids.middle.features, grids.fine.features]
+            if stage == "fine":
+                mid_opt.add_param_group({"params": [grids.fine.features]})
+            opt = mid_opt
+        params = [t for group in opt.param_groups for t in group["params"]]
         for t in params:
             t.requires_grad_(True)
         _fit(fit, pool.occupied, stage, opt, p.standard_iters, p.short_iters, p.batch, gen, record(stage))

@@ -179,15 +179,15 @@ class FitPhase:
         idx = torch.randint(0, slot.points.shape[0], (s.batch,), generator=gen).to(self.device)
         points, labels = slot.points[idx], slot.labels[idx]
         warm = self.level == "fine" and slot.age < s.mid_warmup
+        grid_params = [g.features for g in slot.grids.values()]
         if self.level == "fine" and slot.age == s.mid_warmup and s.fresh_fine_optimizer:
-            slot.optimizer = torch.optim.Adam([g.features for g in slot.grids.values()], lr=s.grid_lr)
+            slot.optimizer = torch.optim.Adam(grid_params, lr=s.grid_lr)
         t = step / max(1, s.steps - 1)
         for group in self.optimizer.param_groups:
             group["lr"] = s.decoder_lr * (s.final_lr_fraction + (1 - s.final_lr_fraction) * 0.5 * (1 + math.cos(math.pi * t)))
         loss = loss_fn(self.logits(slot, points, with_fine=not warm), labels)
         out = {"bce": float(loss.detach())}
         train_decoder = not warm
-        grid_params = [g.features for g in slot.grids.values()]
         slot.optimizer.zero_grad(set_to_none=True)
         self.optimizer.zero_grad(set_to_none=True)
         if train_decoder and s.held_out_points > 0:
