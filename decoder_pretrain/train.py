@@ -127,13 +127,12 @@ def held_out_levels() -> dict[str, LevelSettings]:
     neither denser crops nor held-out points nor a start from random weights made it a better
     200-step prior than a random decoder (measured)."""
     levels = default_levels()
+    dense = {"region_points": 200_000, "held_out_points": 100_000}
+    mid, fine = levels["middle"], levels["fine"]
     return {
         "coarse": levels["coarse"],
-        "middle": replace(levels["middle"], fit=FitPhaseSettings(steps=12_000, slots=16, batch=10_000, region_points=200_000,
-                                                                 held_out_points=100_000, grid_life=200, decoder_lr=2e-3)),
-        "fine": replace(levels["fine"], fit=FitPhaseSettings(steps=6000, slots=8, batch=10_000, region_points=200_000,
-                                                             held_out_points=100_000, grid_life=600, mid_warmup=200,
-                                                             decoder_lr=1e-2)),
+        "middle": replace(mid, fit=replace(mid.fit, steps=12_000, grid_life=200, **dense)),
+        "fine": replace(fine, fit=replace(fine.fit, steps=6000, mid_warmup=200, decoder_lr=1e-2, fresh_fine_optimizer=False, **dense)),
     }
 
 
