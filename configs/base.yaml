@@ -12,7 +12,6 @@ sampling:
   n_stratified: 32
   n_importance: 16
   surface_band: 0.05
-perturb: false
 tracking:
   iters: 10
   lr: 1.0e-3
@@ -21,11 +20,13 @@ tracking:
   color_weight: 0.5
   outlier_factor: 10.0
   coarse_prediction: true
+  perturb: true  # the reference code: false; see README, "Status of the SLAM stage"
 mapping:
   every: 5
   iters: 60
   first_iters: 1500
   first_lr_factor: 5.0
+  perturb: true  # the reference code: false; see README, "Status of the SLAM stage"
   pixels: 1000
   window: 5
   keyframe_every: 50

@@ -102,6 +102,10 @@ class TrackingConfig:
     found 84-100 %)"""
     min_valid_depth: float = 0.02
     """fraction of valid depth pixels below which a frame is not tracked (pose predicted, warned)"""
+    perturb: bool = True
+    """jitter the stratified samples (the reference code does not), one draw per frame like the
+    pixels (``resample_pixels``). With the same sample depths for every frame a camera moving along
+    its viewing axis stalls, even with mapping's samples jittered (README, "Status of the SLAM stage")"""
     blowup_factor: float = 20.0
     """a final loss above this times the median of recent frames' losses counts as a failure"""
 
@@ -118,6 +122,10 @@ class MappingConfig:
     """iterations on the first frame"""
     first_lr_factor: float = 5.0
     """learning-rate multiplier on the first frame (reference code)"""
+    perturb: bool = True
+    """jitter the stratified samples of every iteration (the reference code does not). With fixed
+    sample depths free space is only supervised at those depths, and the map renders short from
+    poses it was not built at (README, "Status of the SLAM stage")"""
     pixels: int = 1000
     """pixels sampled per iteration over the window (M)"""
     window: int = 5
@@ -176,8 +184,6 @@ class RunConfig:
     """folder of pretrained decoders; None: the weights shipped with nicepipe"""
     scene: SceneConfig = field(default_factory=SceneConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
-    perturb: bool = False
-    """jitter the stratified samples during optimisation (the reference code does not)"""
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
 

@@ -248,7 +248,7 @@ class Scheduler:
     def _run_tracking(self, frame: FrameTensors, init: np.ndarray, iters: int, lr_factor: float):
         return track(
             self.scene, self.camera, frame, init, self.config.tracking, self.config.sampling, self.generator,
-            observed=self.observed, iters=iters, lr_factor=lr_factor, perturb=self.config.perturb,
+            observed=self.observed, iters=iters, lr_factor=lr_factor, perturb=self.config.tracking.perturb,
         )
 
     def _failed(self, loss: float) -> bool:
@@ -282,7 +282,7 @@ class Scheduler:
             lr_factor=cfg.first_lr_factor if first else 1.0,
             optimise_poses=[k for k in window_ids if k != 0],
             frustum=masks,
-            perturb=self.config.perturb,
+            perturb=self.config.mapping.perturb,
             references=references,
         )
         for k, c2w in result.poses.items():

@@ -100,7 +100,7 @@ def track(
     n_iters = config.iters if iters is None else iters
     scene.requires_grad_(False)
     field = tracking_field(scene, observed if config.coarse_prediction else None, config.use_color)
-    pixels = _PixelDraw(frame, config, generator)
+    pixels = _PixelDraw(frame, config, generator, perturb)
     run = _track_lm if config.optimizer == "lm" else _track_adam
     best, first_loss, best_loss, done = run(
         scene, camera, frame, field, pixels, np.array(init_c2w, dtype=np.float64), config, sampling, generator,
@@ -113,13 +113,24 @@ def track(
 
 
 class _PixelDraw:
-    """The pixels of an iteration: one draw per frame, or a new draw per iteration if asked."""
+    """The pixels and sample jitter of an iteration: one draw per frame, or a new draw per
+    iteration if asked (``resample_pixels``). With one draw every iteration renders the same rays at
+    the same sample depths, so the loss of one pose compares with another's like for like."""
 
-    def __init__(self, frame: FrameTensors, config: TrackingConfig, generator: torch.Generator):
+    def __init__(self, frame: FrameTensors, config: TrackingConfig, generator: torch.Generator, perturb: bool = False):
         self.frame, self.config, self.generator = frame, config, generator
         self.u, self.v = sample_pixels(frame.depth, config.pixels, config.ignore_edge, generator)
+        self._jitter_seed = None
+        if perturb and not config.resample_pixels:
+            self._jitter_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
         self.rejected: list[float] = []
         self._last: tuple[Tensor, Tensor, Tensor] | None = None  # u, v, keep of the last record
+
+    def jitter(self) -> torch.Generator:
+        """The generator of this iteration's sample jitter."""
+        if self._jitter_seed is None:
+            return self.generator
+        return torch.Generator().manual_seed(self._jitter_seed)
 
     def at(self, it: int) -> tuple[Tensor, Tensor]:
         if self.config.resample_pixels and it > 0:
@@ -164,7 +175,7 @@ def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, gen
         if len(u) == 0:
             break
         rays = frame_rays(camera, frame, c2w, u, v)
-        out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=generator)
+        out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=pixels.jitter())
         loss, keep = _kept_loss(per_pixel_loss(out, rays.depth, rays.rgb, config), config.outlier_factor)
         pixels.record(keep)
         value = float(loss.detach())
@@ -208,7 +219,7 @@ def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, gener
         directions = base.directions.detach().clone().requires_grad_(need_grad)
         rays = Rays(origins, directions, base.pixels, base.depth, base.rgb)
         with torch.set_grad_enabled(need_grad):
-            out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=generator)
+            out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=pixels.jitter())
             loss_px = per_pixel_loss(out, rays.depth, rays.rgb, config)
             loss, keep = _kept_loss(loss_px, config.outlier_factor)
         pixels.record(keep)

@@ -149,6 +149,27 @@ def test_moving_object_keeps_ate_within_1_5x_of_static(static_run, static_seq, d
     assert sum(dynamic) <= 1.5 * sum(static), figures
 
 
+FORWARD_SEED = 7  # the synthetic room whose camera path runs toward the scene
+
+
+@pytest.mark.slow
+def test_camera_moving_toward_the_scene_keeps_track(tmp_path):
+    """Seed 7's camera moves mostly along its own viewing axis. With the same sample depths in
+    every iteration (``tracking.perturb=false mapping.perturb=false``, the reference code's choice)
+    the camera stalls: ATE 11.0 cm here, seed 3 played backwards 17.0 cm; with mapping's samples
+    alone jittered 3.7 cm (README, "Status of the SLAM stage")."""
+    seq_path = make_sequence(tmp_path, "room", 40, seed=FORWARD_SEED)
+    with Sequence(seq_path) as seq:
+        poses = seq.poses
+    steps = np.einsum("nji,nj->ni", poses[:-1, :3, :3], poses[1:, :3, 3] - poses[:-1, :3, 3])
+    forward = steps[:, 2] / np.linalg.norm(steps, axis=1)
+    assert forward.mean() > 0.6, f"the path no longer runs toward the scene ({forward.mean():.2f})"
+    run = tmp_path / "run"
+    run_slam(seq_path, run)
+    ate, errors = ate_cm(run, seq_path)
+    assert len(errors) == 40 and ate < ATE_CM, f"ATE {ate:.2f} cm"
+
+
 @pytest.mark.slow
 def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
     """Frames 16-59 dropped (1.5 s; the camera moves 70 cm in the gap): the gap is logged on the
