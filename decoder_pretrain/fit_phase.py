@@ -19,8 +19,9 @@ decoder for ``mid_warmup`` steps, as mapping does (paper Sec. 3.4, staged optimi
 + fine together while the fine decoder learns, with the same optimiser: the mid features keep
 their Adam moments and the fine ones start theirs, as in run-time mapping, where one Adam spans
 the stages (:func:`nicepipe.pipeline.mapping.map_window`). A fresh optimiser there would move
-every converged mid feature by about its learning rate on its first step; the shipped weights
-were trained that way (``fresh_fine_optimizer``, kept so that the default recipe reproduces them).
+every converged mid feature by about its learning rate on its first step; the sparse recipe's
+weights (shipped until session 7) were trained that way (``fresh_fine_optimizer``, kept so that
+``pretrain --recipe sparse`` reproduces them).
 
 With ``held_out_points`` the decoder's loss is taken on labelled points of the crop that the grid
 is never fitted to: the decoder is then rewarded for what a fitted grid predicts *between* the
@@ -28,7 +29,7 @@ points it was fitted to (``decoders eval`` tests on such points), not for helpin
 memorise them.
 
 Measured here with ``decoders eval``'s mid figures (200-step / 800-step uniform IoU, 800-step
-near-surface IoU; random decoders 0.872 / 0.916, 0.825), continuing the earlier shipped mid
+near-surface IoU; random decoders 0.872 / 0.916, 0.825), continuing the sparse recipe's mid
 decoder (40k fitted points per crop, no held-out points: 0.940 / 0.957, 0.872): 4000 more steps
 with 200k fitted points per crop 0.955 / 0.969, 0.896 (a fitted grid generalises from denser
 points; with 40k the crop grid memorises them); 4000 more with grid life 200 0.956 / 0.970,

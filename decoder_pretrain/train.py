@@ -100,11 +100,12 @@ class LevelSettings:
         return tuple((n - 1) * self.voxel_size for n in self.vertices)  # type: ignore[return-value]
 
 
-def default_levels() -> dict[str, LevelSettings]:
-    """The shipped settings: a short encoder phase, then the grid-fitting phase, which measured
-    here is what makes the decoders a fast prior (see :mod:`~nicepipe.decoder_pretrain.fit_phase`).
-    About 20 minutes for all three levels on this 2-core machine. :func:`held_out_levels` is a
-    better prior by ``decoders eval`` but not what SLAM was tuned and tested with."""
+def sparse_levels() -> dict[str, LevelSettings]:
+    """``pretrain --recipe sparse``: a short encoder phase, then the grid-fitting phase, which
+    measured here is what makes the decoders a fast prior (see
+    :mod:`~nicepipe.decoder_pretrain.fit_phase`), with 40k fitted points per crop. About 20 minutes
+    for all three levels on this 2-core machine. The weights shipped until session 7; by ``decoders
+    eval`` a worse prior than :func:`held_out_levels`' (3 of 8 targets, README)."""
     return {
         "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=200, batch=8,
                                 fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=400, decoder_lr=2e-3)),
@@ -118,15 +119,16 @@ def default_levels() -> dict[str, LevelSettings]:
 
 
 def held_out_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe held-out``: mid and fine crops carry 200k fitted points (the density of
-    ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from, more
-    fitting steps, and the fine level continues the mid optimiser as mapping does (about 36
-    minutes here). By ``decoders eval`` a better prior than the shipped weights (README); with them
-    SLAM on the 40-frame test rooms of seeds 0 / 1 / 2 ended 3.66 / 1.52 / 1.39 cm off instead of
-    1.30 / 1.30 / 0.96 cm, so they are not shipped. The coarse level is the shipped one:
-    neither denser crops nor held-out points nor a start from random weights made it a better
-    200-step prior than a random decoder (measured)."""
-    levels = default_levels()
+    """The default recipe (the shipped weights): mid and fine crops carry 200k fitted points (the
+    density of ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from,
+    more fitting steps, and the fine level continues the mid optimiser as mapping does (about 36
+    minutes here). 5 of 8 ``decoders eval`` targets (sparse: 3). Before sample jitter (session 7)
+    SLAM with these weights was worse (test rooms of seeds 0 / 1 / 2: 3.66 / 1.52 / 1.39 cm vs
+    1.30 / 1.30 / 0.96 with the sparse ones); with it the two are level over rooms 0-7 (mean ATE
+    0.76 cm static for both, README). The coarse level is the sparse one: neither denser crops
+    nor held-out points nor a start from random weights made it a better 200-step prior than a
+    random decoder (measured)."""
+    levels = sparse_levels()
     dense = {"region_points": 200_000, "held_out_points": 100_000}
     mid, fine = levels["middle"], levels["fine"]
     return {
@@ -136,8 +138,8 @@ def held_out_levels() -> dict[str, LevelSettings]:
     }
 
 
-RECIPES = {"shipped": default_levels, "held-out": held_out_levels}
-"""``nicepipe pretrain --recipe``: named level settings."""
+RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels}
+"""``nicepipe pretrain --recipe``: named level settings (the first is the default)."""
 
 
 @dataclass(frozen=True)
@@ -147,7 +149,7 @@ class TrainConfig:
     seed: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    levels: dict[str, LevelSettings] = field(default_factory=default_levels)
+    levels: dict[str, LevelSettings] = field(default_factory=held_out_levels)
     validation_rooms: int = 2
     """Held-out rooms for the IoU shown while training."""
     validation_crops: int = 8

@@ -279,6 +279,7 @@ def test_fine_stage_continues_the_mid_optimiser_unless_asked(pools, fresh):
     phase.step(2, occupancy_bce, project_exact_residual)
     assert (phase.slots[0].optimizer is opt) is not fresh
     assert int(phase.slots[0].optimizer.state[mid]["step"]) == (1 if fresh else 3)
-    # the shipped recipe was trained with a fresh optimiser, the held-out recipe continues it
-    assert RECIPES["shipped"]()["fine"].fit.fresh_fine_optimizer and not RECIPES["held-out"]()["fine"].fit.fresh_fine_optimizer
-    assert RECIPES["held-out"]()["coarse"] == RECIPES["shipped"]()["coarse"]
+    # the sparse recipe was trained with a fresh optimiser, the held-out (default) recipe continues it
+    assert RECIPES["sparse"]()["fine"].fit.fresh_fine_optimizer and not RECIPES["held-out"]()["fine"].fit.fresh_fine_optimizer
+    assert RECIPES["held-out"]()["coarse"] == RECIPES["sparse"]()["coarse"]
+    assert TrainConfig().levels == RECIPES["held-out"]()

@@ -138,6 +138,6 @@ def test_start_in_free_space_makes_the_mid_level_empty_and_is_deterministic():
         for s in scenes:
             s.start_in_free_space()
         after = scenes[0].query(_points(2000), "middle").occupancy
-    assert before.mean() > 0.5  # the shipped mid decoder reads a near-zero feature as occupied
-    assert after.mean() < 0.05 and (after < 0.5).all()
+    # the sparse-recipe mid decoder read the N(0, 0.01^2) start as 78 % occupied, the shipped one 18 %
+    assert after.mean() < 0.05 and (after < 0.5).all() and after.mean() < before.mean()
     assert torch.equal(scenes[0].grids.middle.features, scenes[1].grids.middle.features)
