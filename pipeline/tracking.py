@@ -103,7 +103,7 @@ def track(
     pixels = _PixelDraw(frame, config, generator, perturb)
     run = _track_lm if config.optimizer == "lm" else _track_adam
     best, first_loss, best_loss, done = run(
-        scene, camera, frame, field, pixels, np.array(init_c2w, dtype=np.float64), config, sampling, generator,
+        scene, camera, frame, field, pixels, np.array(init_c2w, dtype=np.float64), config, sampling,
         n_iters, lr_factor, perturb,
     )
     return TrackingResult(
@@ -154,7 +154,7 @@ class _PixelDraw:
         return float(np.mean(self.rejected)) if self.rejected else 0.0
 
 
-def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, generator, n_iters, lr_factor, perturb):  # noqa: ANN001, ANN202
+def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, n_iters, lr_factor, perturb):  # noqa: ANN001, ANN202
     """The paper's tracking: Adam on quaternion + translation, lowest-loss pose kept."""
     device = scene.device
     param = poses.matrix_to_quaternion_translation_torch(torch.as_tensor(init)).to(torch.float32).to(device)
@@ -193,7 +193,7 @@ def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, gen
     return best, first_loss, best_loss, n_iters
 
 
-def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, generator, n_iters, lr_factor, perturb):  # noqa: ANN001, ANN202
+def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, n_iters, lr_factor, perturb):  # noqa: ANN001, ANN202
     """Levenberg-Marquardt on the tracking loss, one render per iteration.
 
     Every ray's outputs depend on its own origin and direction only, so one backward pass of the
