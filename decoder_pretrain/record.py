@@ -8,6 +8,7 @@ existing record, so ``--level middle`` after ``--level all`` updates only the mi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -18,6 +19,38 @@ from nicepipe.atomic import write_text_atomic
 from nicepipe.errors import NicepipeError
 
 RECORD_NAME = "pretrain.json"
+
+KEY_OPTIONAL: dict[str, Any] = {"key": "optional"}
+"""Field metadata for a settings field added after weights were shipped: :func:`settings_key`
+leaves it out while it holds its default, so the config key of weights made before the field
+existed stays valid (``field(default=..., metadata=KEY_OPTIONAL)``)."""
+
+
+def settings_key(value: Any) -> Any:
+    """``dataclasses.asdict`` for config keys: nested dataclasses become dicts (tuples stay
+    tuples, as ``asdict`` leaves them, so stored checkpoint keys compare equal), except that
+    :data:`KEY_OPTIONAL` fields at their default are left out."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        out = {}
+        for f in dataclasses.fields(value):
+            v = getattr(value, f.name)
+            if f.metadata.get("key") == KEY_OPTIONAL["key"] and v == _field_default(f):
+                continue
+            out[f.name] = settings_key(v)
+        return out
+    if isinstance(value, dict):
+        return {k: settings_key(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(settings_key(v) for v in value)
+    return value
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    raise TypeError(f"settings field {f.name!r} is marked KEY_OPTIONAL but has no default")
 
 
 def code_version(start: Path | None = None) -> str | None:

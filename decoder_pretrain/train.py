@@ -45,7 +45,7 @@ from nicepipe.decoder_pretrain.data import (
 )
 from nicepipe.decoder_pretrain.encoder import EncoderConfig, PointCloudEncoder, grid_table
 from nicepipe.decoder_pretrain.fit_phase import FitPhase, FitPhaseSettings
-from nicepipe.decoder_pretrain.record import code_version, command_line, update_record
+from nicepipe.decoder_pretrain.record import code_version, command_line, settings_key, update_record
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import (
     OCCUPANCY_LEVELS,
@@ -348,8 +348,9 @@ def _checkpoint_payload(level: str, it: int, config: TrainConfig, encoder, decod
 
 
 def _level_key(config: TrainConfig, level: str) -> dict[str, Any]:
-    """What a level's result depends on (a checkpoint made with anything else is refused)."""
-    d = config.as_dict()
+    """What a level's result depends on (a checkpoint made with anything else is refused). A
+    settings field added later keeps older keys valid when marked :data:`~nicepipe.decoder_pretrain.record.KEY_OPTIONAL`."""
+    d = settings_key(config)
     key = {"seed": d["seed"], "data": d["data"], "encoder": d["encoder"], level: d["levels"][level]}
     if level == "fine":
         key["middle"] = d["levels"]["middle"]

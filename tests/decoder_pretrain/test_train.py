@@ -4,7 +4,7 @@ zero-residual regulariser, strict loading of the written weights, and the CLI.""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +13,12 @@ import torch
 
 from nicepipe.decoder_pretrain.data import CropSpec, DataConfig, RoomPool, held_out_room_seeds, sample_batch, training_room_seeds
 from nicepipe.decoder_pretrain.fit_phase import FitPhaseSettings
+from nicepipe.decoder_pretrain.record import KEY_OPTIONAL, settings_key
 from nicepipe.decoder_pretrain.train import (
     LevelModel,
     LevelSettings,
     TrainConfig,
+    _key_digest,
     build_models,
     crop_geometry,
     interpolate_crops,
@@ -25,7 +27,7 @@ from nicepipe.decoder_pretrain.train import (
     validation_batch,
 )
 from nicepipe.errors import NicepipeError
-from nicepipe.pipeline.decoders import load_decoder, load_pretrained
+from nicepipe.pipeline.decoders import default_weights_dir, load_decoder, load_pretrained, read_decoder_metadata
 from nicepipe.pipeline.grids import FeatureGrid
 
 
@@ -137,6 +139,31 @@ def test_resume_refuses_other_settings(pools, tmp_path):
     _train("coarse", tiny_config(2), pools, tmp_path)
     with pytest.raises(NicepipeError, match="other settings"):
         _train("coarse", tiny_config(3), pools, tmp_path, resume=True)
+
+
+def test_shipped_weights_carry_the_default_recipes_config_key():
+    """``load_frozen_middle`` compares these keys: a settings change that alters them (a new field
+    not marked KEY_OPTIONAL) would make the shipped middle.pt unusable for ``--level fine``."""
+    config = TrainConfig()
+    for level in ("coarse", "middle", "fine"):
+        assert read_decoder_metadata(default_weights_dir() / f"{level}.pt")["config_key"] == _key_digest(config, level)
+
+
+def test_a_key_optional_field_at_its_default_leaves_the_key_unchanged():
+    @dataclass(frozen=True)
+    class Before:
+        steps: int = 3
+        sizes: tuple[int, int] = (1, 2)
+
+    @dataclass(frozen=True)
+    class After:
+        steps: int = 3
+        sizes: tuple[int, int] = (1, 2)
+        new: float = field(default=0.5, metadata=KEY_OPTIONAL)
+
+    assert settings_key(After()) == settings_key(Before()) == {"steps": 3, "sizes": (1, 2)}
+    assert settings_key(After(new=0.25)) == {"steps": 3, "sizes": (1, 2), "new": 0.25}
+    assert settings_key({"a": [After()]}) == {"a": [{"steps": 3, "sizes": (1, 2)}]}
 
 
 def test_fine_needs_the_middle_level(tmp_path):
