@@ -126,8 +126,10 @@ def held_out_levels() -> dict[str, LevelSettings]:
     SLAM with these weights was worse (test rooms of seeds 0 / 1 / 2: 3.66 / 1.52 / 1.39 cm vs
     1.30 / 1.30 / 0.96 with the sparse ones); with it the two are level over rooms 0-7 (mean ATE
     0.76 cm static for both, README). The coarse level is the sparse one: neither denser crops
-    nor held-out points nor a start from random weights made it a better 200-step prior than a
-    random decoder (measured)."""
+    nor held-out points nor a start from random weights nor meta-training through unrolled grid
+    steps made it a better 200-step prior than a random decoder (measured). Fine crops with the
+    protocol's point density (50k or 25k fitted points) meet the fine ``decoders eval`` targets
+    but map worse in SLAM (session 8, README), so the fine crops stay at 200k."""
     levels = sparse_levels()
     dense = {"region_points": 200_000, "held_out_points": 100_000}
     mid, fine = levels["middle"], levels["fine"]
