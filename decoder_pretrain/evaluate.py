@@ -17,6 +17,9 @@ The fixed protocol (issue 3), seeded and the same for every weights folder:
   (mid features keep their moments, fine features join), as run-time mapping's one optimiser
   spans its stages; a fresh Adam would first move every converged mid feature by about the
   learning rate.
+* Reference for the fine stage: the mid alone, continued from where the fine stage starts for as
+  many steps with the same batches (``iou_mid_alone``, ``iou_near_mid_alone`` in the fine entry):
+  what the fine grid adds beyond more mid steps. It leaves every other figure unchanged.
 * Baseline: the same with randomly initialised frozen decoders of the same architecture.
 * Zero-residual error: max |f²(p, [φ¹, 0])| over the room's uniform test points with mid
   features taken from the fitted mid grid, from N(0, 0.01²) (its initialisation) and from
@@ -30,6 +33,7 @@ are computed once because neither the points nor the frozen decoders change.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -202,24 +206,26 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
     check = _Field(grids, decoders, test.points)
     budgets = {p.short_iters: "short", p.standard_iters: "standard"}
 
-    def record(stage: str):  # noqa: ANN202
+    def record(stage: str, key: str | None = None):  # noqa: ANN202
         def cb(step: int) -> None:
             with torch.no_grad():
                 pred = check.logits(stage) > 0
             name = budgets[step]
-            counts.add((what, stage, name + "/uniform"), _iou(pred[~test.near], test.occupied[~test.near]))
-            counts.add((what, stage, name + "/near"), _iou(pred[test.near], test.occupied[test.near]))
+            counts.add((what, key or stage, name + "/uniform"), _iou(pred[~test.near], test.occupied[~test.near]))
+            counts.add((what, key or stage, name + "/near"), _iou(pred[test.near], test.occupied[test.near]))
             bar.update(1)
         return cb
 
     # mid + fine continue the mid fit's optimiser with the fine features added (the mid features
     # keep their Adam moments), as run-time mapping's one Adam spans its stages
     mid_opt = torch.optim.Adam([grids.middle.features], lr=p.lr)
+    before_fine = None
     for stage in stages:
         if stage == "coarse":
             opt = torch.optim.Adam([grids.coarse.features], lr=p.lr)
         else:
             if stage == "fine":
+                before_fine = (grids.middle.features.detach().clone(), copy.deepcopy(mid_opt.state_dict()), gen.get_state())
                 mid_opt.add_param_group({"params": [grids.fine.features]})
             opt = mid_opt
         params = [t for group in opt.param_groups for t in group["params"]]
@@ -228,6 +234,8 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
         _fit(fit, pool.occupied, stage, opt, p.standard_iters, p.short_iters, p.batch, gen, record(stage))
         for t in params:
             t.requires_grad_(False)
+        if stage == "fine":
+            _mid_alone_reference(fit, pool.occupied, grids.middle, before_fine, p, gen, record("middle", MID_ALONE))
 
     # zero-residual error of the fine decoder, mid features from the fitted grid and two random sets
     with torch.no_grad():
@@ -237,6 +245,30 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
         mids = [mid_fit] + [(torch.randn(mid_fit.shape, generator=gen) * s).to(device) for s in (0.01, spread)]
         worst = max(float(decoders["fine"](uni, torch.cat([m, torch.zeros_like(m)], dim=1)).abs().max()) for m in mids)
     return {"zero_residual_max": worst, "middle_feature_std": spread}
+
+
+MID_ALONE = "middle_alone"
+"""Counts key of the reference fit: the mid alone, continued for the fine stage's budget."""
+
+
+def _mid_alone_reference(fit: _Field, labels: Tensor, middle: FeatureGrid, before_fine: tuple[Tensor, dict, Tensor],
+                         p: EvalProtocol, gen: torch.Generator, on_budget) -> None:  # noqa: ANN001
+    """What the fine stage adds: the mid fit continued alone from where the fine stage started,
+    with the same batches, for as many steps. Leaves the mid grid and ``gen`` as the fine stage
+    left them, so every other figure is the same with or without this reference."""
+    after_features, after_gen = middle.features.detach().clone(), gen.get_state()
+    features, opt_state, gen_state = before_fine
+    with torch.no_grad():
+        middle.features.copy_(features)
+    opt = torch.optim.Adam([middle.features], lr=p.lr)
+    opt.load_state_dict(copy.deepcopy(opt_state))
+    gen.set_state(gen_state)
+    middle.features.requires_grad_(True)
+    _fit(fit, labels, "middle", opt, p.standard_iters, p.short_iters, p.batch, gen, on_budget)
+    middle.features.requires_grad_(False)
+    with torch.no_grad():
+        middle.features.copy_(after_features)
+    gen.set_state(after_gen)
 
 
 def random_decoders(seed: int, arch: DecoderArchitecture | None = None) -> dict[str, OccupancyDecoder]:
@@ -261,7 +293,7 @@ def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProto
     rooms = [generate_room(s) for s in held_out_room_seeds(p.rooms)]
     counts = _Counts()
     zero: list[dict[str, float]] = []
-    bar = progress(total=len(rooms) * 2 * 3 * 2, desc="decoders eval", unit="fit")
+    bar = progress(total=len(rooms) * 2 * 4 * 2, desc="decoders eval", unit="fit")
     for i, room in enumerate(rooms):
         points = room_points(room, p, i)
         zero.append(_evaluate_room(room, points, pretrained, "pretrained", p, counts, i, bar, device))
@@ -275,6 +307,9 @@ def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProto
             entry["iou_near" + suffix] = counts.iou((what, stage, "standard/near"))
             entry["iou_short" + suffix] = counts.iou((what, stage, "short/uniform"))
             entry["iou_short_near" + suffix] = counts.iou((what, stage, "short/near"))
+            if stage == "fine":  # the reference: the mid alone for the fine stage's steps
+                entry["iou_mid_alone" + suffix] = counts.iou((what, MID_ALONE, "standard/uniform"))
+                entry["iou_near_mid_alone" + suffix] = counts.iou((what, MID_ALONE, "standard/near"))
         levels[stage] = entry
     folder = Path(weights_dir) if weights_dir is not None else None
     return {
@@ -310,6 +345,10 @@ def format_report(result: dict[str, Any]) -> str:
     for lvl, e in result["levels"].items():
         lines.append(f"{lvl:8s} {e['iou']:7.4f} {e['iou_random']:7.4f} {e['iou_near']:7.4f} {e['iou_near_random']:7.4f} "
                      f"{e['iou_short']:7.4f} {e['iou_short_random']:7.4f}")
+    f = result["levels"]["fine"]
+    lines.append(f"fine stage vs the mid alone for as many steps: iou {f['iou']:.4f} vs {f['iou_mid_alone']:.4f}, "
+                 f"near {f['iou_near']:.4f} vs {f['iou_near_mid_alone']:.4f} (random: {f['iou_random']:.4f} vs "
+                 f"{f['iou_mid_alone_random']:.4f}, {f['iou_near_random']:.4f} vs {f['iou_near_mid_alone_random']:.4f})")
     lines.append(f"zero-residual max |f2(p, [phi1, 0])| = {result['zero_residual_max']:.3g}")
     lines += [f"  {'ok  ' if ok else 'FAIL'} {name}" for name, ok in result["targets"].items()]
     return "\n".join(lines)

@@ -68,12 +68,25 @@ def test_baseline_decoders_as_weights_give_the_baseline_numbers(tmp_path):
     res = evaluate_decoders(folder, TINY)
     assert set(res["levels"]) == {"coarse", "middle", "fine"}
     for entry in res["levels"].values():
-        for key in ("iou", "iou_near", "iou_short"):
+        for key in ("iou", "iou_near", "iou_short") + (("iou_mid_alone", "iou_near_mid_alone") if "iou_mid_alone" in entry else ()):
             assert 0.0 <= entry[key] <= 1.0
             assert entry[key] == entry[key + "_random"]
     assert res["zero_residual_max"] > 0  # a random fine decoder is no zero-residual decoder
     assert res["targets"]["zero_residual<1e-3"] is False
     json.dumps(res)
+
+
+def test_a_zero_fine_decoder_scores_exactly_the_mid_alone_reference(tmp_path):
+    """Known answer for the fine stage's reference: with a residual that is exactly zero the fine
+    features get no gradient, so mid + fine is the mid alone with the same batches."""
+    decoders = random_decoders(321)
+    with torch.no_grad():
+        decoders["fine"].net.output.weight.zero_()
+        decoders["fine"].net.output.bias.zero_()
+    res = evaluate_decoders(_save(decoders, tmp_path), TINY)
+    fine = res["levels"]["fine"]
+    assert fine["iou"] == fine["iou_mid_alone"] and fine["iou_near"] == fine["iou_near_mid_alone"]
+    assert fine["iou_random"] != fine["iou_mid_alone_random"] or fine["iou_near_random"] != fine["iou_near_mid_alone_random"]
 
 
 def test_other_decoders_give_other_numbers_and_fitting_improves(tmp_path):
