@@ -16,6 +16,7 @@ from nicepipe.decoder_pretrain.evaluate import (
     FAST_PROTOCOL,
     EvalProtocol,
     evaluate_decoders,
+    format_report,
     labelled_points,
     random_decoders,
 )
@@ -86,6 +87,7 @@ def test_a_zero_fine_decoder_scores_exactly_the_mid_alone_reference(tmp_path):
     res = evaluate_decoders(_save(decoders, tmp_path), TINY)
     fine = res["levels"]["fine"]
     assert fine["iou"] == fine["iou_mid_alone"] and fine["iou_near"] == fine["iou_near_mid_alone"]
+    assert f"iou {fine['iou']:.4f} vs {fine['iou_mid_alone']:.4f}" in format_report(res)
     assert fine["iou_random"] != fine["iou_mid_alone_random"] or fine["iou_near_random"] != fine["iou_near_mid_alone_random"]
 
 
