@@ -170,11 +170,6 @@ class TrainConfig:
 
         return replace(self, levels={k: cut(v) for k, v in self.levels.items()})
 
-    def as_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["levels"] = {k: asdict(v) for k, v in self.levels.items()}  # asdict recurses into fit
-        return d
-
 
 @dataclass
 class LevelResult:
