@@ -24,6 +24,16 @@
   thread's MXCSR register and new threads copy their creator's, so :func:`configure_torch` starts
   torch's OpenMP workers once with the flag on (they only ever run torch kernels) and turns it
   off again on the main thread, which sets it only inside :func:`flush_denormals`.
+- MKL's vector maths (VML) warmed up on one thread (:func:`warm_up_vml`): ATen hands float32 and
+  float64 ``sin``, ``exp``, ``sqrt``, ... to VML from each worker thread, and the oneMKL in the
+  torch wheels (2024.2, reported as pytorch/pytorch#188792) picks each function's kernel on its
+  first call; when that first call runs on two threads at once, one of them can compute its whole
+  chunk with the low-accuracy kernel (errors up to 1.5e-4, ~1000 ulp, for ``sin``), once. That
+  was nicepipe's rare 2-thread nondeterminism: the first sizable ``sin`` of a run is the Fourier
+  embedding of the mid grid's free-space fit, and recomputing it with half of the values from
+  VML's low-accuracy mode reproduces the outliers' signature (loss at the zero feature 24-40 float
+  ulps off, feature 1.6e-4 off; observed: 34 ulps, 1.5e-4). One call per function on a
+  one-element tensor runs on the calling thread alone and settles the choice for the process.
 """
 
 from __future__ import annotations
@@ -63,10 +73,27 @@ def configure_torch() -> None:
         return
     import torch
 
+    warm_up_vml()
     torch.set_flush_denormal(True)
     torch.ones(1 << 20).mul_(2.0)  # a parallel kernel: the OpenMP workers start now, with the flag
     torch.set_flush_denormal(False)
     _torch_configured = True
+
+
+VML_OPS = ("acos", "asin", "atan", "cos", "erf", "erfc", "erfinv", "exp", "log", "log10", "log2", "sin", "sqrt", "tan", "tanh", "trunc")
+"""The torch functions ATen computes with MKL VML for float32 and float64 (``IMPLEMENT_VML_MKL`` in
+``ATen/cpu/vml.h``; checked against the installed header by the tests)."""
+
+
+def warm_up_vml() -> None:
+    """Call every VML-backed function once per precision on one element, on this thread, so that
+    oneMKL settles its kernel choice before any multi-threaded call (see the module docstring)."""
+    import torch
+
+    for name in VML_OPS:
+        op = getattr(torch, name)
+        for dtype in (torch.float32, torch.float64):
+            op(torch.full((1,), 0.5, dtype=dtype))
 
 
 @contextlib.contextmanager

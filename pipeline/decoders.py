@@ -35,7 +35,7 @@ from nicepipe.atomic import atomic_path
 from nicepipe.errors import NicepipeError
 from nicepipe.runtime import configure_torch
 
-configure_torch()  # torch's worker threads start with denormals flushed (nicepipe.runtime)
+configure_torch()  # workers start with denormals flushed; MKL VML kernels chosen on one thread (nicepipe.runtime)
 
 OCCUPANCY_SCALE = 10.0
 OCCUPANCY_LEVELS = ("coarse", "middle", "fine")

@@ -28,3 +28,42 @@ def test_a_wait_policy_the_user_set_is_kept():
     env = {"OMP_WAIT_POLICY": "ACTIVE", "PATH": "/usr/bin:/bin"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
     assert out == ["ACTIVE", "None"]
+
+
+def test_every_vml_backed_function_is_warmed_up():
+    """nicepipe.runtime.VML_OPS must name every function the installed torch hands to MKL VML, or
+    that function keeps oneMKL's first-call race (pytorch/pytorch#188792)."""
+    import os
+    import re
+
+    import pytest
+
+    from nicepipe.runtime import VML_OPS
+
+    header = os.path.join(os.path.dirname(torch.__file__), "include", "ATen", "cpu", "vml.h")
+    if not os.path.exists(header):
+        pytest.skip("this torch ships no ATen headers")
+    text = open(header).read()
+    routed = set(re.findall(r"^IMPLEMENT_VML_MKL\((\w+),", text, flags=re.MULTILINE))
+    assert routed, "no IMPLEMENT_VML_MKL lines: the header's layout changed, read it again"
+    assert routed <= set(VML_OPS), f"not warmed up: {sorted(routed - set(VML_OPS))}"
+    assert all(callable(getattr(torch, name)) for name in VML_OPS)
+
+
+def test_configure_torch_warms_vml_on_one_element_before_any_parallel_kernel():
+    code = (
+        "import torch, nicepipe.runtime as r\n"
+        "calls = []\n"
+        "def spy(name):\n"
+        "    orig = getattr(torch, name)\n"
+        "    def f(x, *a, **k):\n"
+        "        calls.append((name, x.numel(), str(x.dtype)))\n"
+        "        return orig(x, *a, **k)\n"
+        "    setattr(torch, name, f)\n"
+        "for n in r.VML_OPS: spy(n)\n"
+        "torch.set_num_threads(2)\n"
+        "r.configure_torch()\n"
+        "print(sorted(set(calls)) == sorted((n, 1, d) for n in r.VML_OPS for d in ('torch.float32', 'torch.float64')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["True"]
