@@ -43,7 +43,7 @@ a resumed run equals an uninterrupted one.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -51,6 +51,7 @@ import torch
 from torch import Tensor
 
 from nicepipe.decoder_pretrain.data import DataConfig, RoomPool, crop_labelled_points
+from nicepipe.decoder_pretrain.record import KEY_OPTIONAL
 from nicepipe.pipeline.decoders import OccupancyDecoder
 from nicepipe.pipeline.grids import FeatureGrid
 
@@ -87,6 +88,10 @@ class FitPhaseSettings:
     many labelled points the grid never fits, and the decoder learns from a batch of those — it
     is rewarded for what the fitted grid predicts between the fitted points, not for helping the
     grid memorise them (``decoders eval`` tests on points the fit never saw)."""
+    region_points_cycle: tuple[int, ...] = field(default=(), metadata=KEY_OPTIONAL)
+    """Non-empty: the crops' fitted-point counts, taken in turn (slot index + its resets), instead of
+    ``region_points``, so that the decoder learns from grids fitted to sparse points (like ``decoders
+    eval``'s pool) as well as dense ones (like mapping's rays); ``--recipe mixed-fine``."""
 
 
 @dataclass
@@ -133,7 +138,8 @@ class FitPhase:
         rng = np.random.default_rng([self.seed, self.level_index, 0xF17, index, resets])
         samples = self.pool.rooms[int(rng.integers(0, len(self.pool)))]
         s = self.settings
-        origin, pts, occ = crop_labelled_points(samples, np.asarray(self.extent), s.region_points + s.held_out_points,
+        fitted = s.region_points_cycle[(index + resets) % len(s.region_points_cycle)] if s.region_points_cycle else s.region_points
+        origin, pts, occ = crop_labelled_points(samples, np.asarray(self.extent), fitted + s.held_out_points,
                                                 s.near_radius, self.data, rng)
         if s.held_out_points > 0:  # a random split: both parts half uniform, half near-surface on average
             order = rng.permutation(len(pts))

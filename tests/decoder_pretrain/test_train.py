@@ -310,3 +310,29 @@ def test_fine_stage_continues_the_mid_optimiser_unless_asked(pools, fresh):
     assert RECIPES["sparse"]()["fine"].fit.fresh_fine_optimizer and not RECIPES["held-out"]()["fine"].fit.fresh_fine_optimizer
     assert RECIPES["held-out"]()["coarse"] == RECIPES["sparse"]()["coarse"]
     assert TrainConfig().levels == RECIPES["held-out"]()
+
+
+def test_region_points_cycle_gives_crops_their_counts_in_turn_and_mixed_fine_changes_only_the_fine(pools):
+    """``region_points_cycle`` sets each crop's fitted-point count by slot index + resets; the
+    ``mixed-fine`` recipe is the default one with that cycle on the fine level alone, so its coarse
+    and mid keys (and the shipped ``middle.pt``) stay valid."""
+    from nicepipe.decoder_pretrain.fit_phase import FitPhase
+    from nicepipe.decoder_pretrain.record import settings_key
+    from nicepipe.decoder_pretrain.train import RECIPES
+    from nicepipe.pipeline.decoders import OccupancyDecoder
+
+    pool, _ = pools
+    s = FitPhaseSettings(steps=4, slots=3, batch=256, region_points=999, held_out_points=100, grid_life=2,
+                         region_points_cycle=(700, 1300))
+    decoder = OccupancyDecoder("middle", generator=torch.Generator().manual_seed(3))
+    phase = FitPhase("middle", decoder, s, {"middle": 0.32}, (2.24, 2.24, 3.2), pool, DataConfig(pool_rooms=2, surface_points=3000),
+                     seed=0, level_index=1)
+    assert [slot.points.shape[0] for slot in phase.slots] == [700, 1300, 700]
+    assert all(slot.held_points.shape[0] == 100 for slot in phase.slots)
+    assert phase._new_slot(0, resets=1).points.shape[0] == 1300  # the next crop of slot 0
+
+    mixed, default = RECIPES["mixed-fine"](), RECIPES["held-out"]()
+    assert mixed["coarse"] == default["coarse"] and mixed["middle"] == default["middle"]
+    assert mixed["fine"].fit.region_points_cycle == (50_000, 200_000)
+    assert settings_key(replace(mixed["fine"].fit, region_points_cycle=())) == settings_key(default["fine"].fit)
+    assert "region_points_cycle" not in settings_key(default["fine"].fit)  # the shipped fine key is unchanged
