@@ -30,10 +30,10 @@
   first call; when that first call runs on two threads at once, one of them can compute its whole
   chunk with the low-accuracy kernel (errors up to 1.5e-4, ~1000 ulp, for ``sin``), once. That
   was nicepipe's rare 2-thread nondeterminism: the first sizable ``sin`` of a run is the Fourier
-  embedding of the mid grid's free-space fit, and recomputing it with half of the values from
-  VML's low-accuracy mode reproduces the outliers' signature (loss at the zero feature 24-40 float
-  ulps off, feature 1.6e-4 off; observed: 34 ulps, 1.5e-4). One call per function on a
-  one-element tensor runs on the calling thread alone and settles the choice for the process.
+  embedding of the mid grid's free-space fit, and the fit with the first thread's chunk of that
+  embedding from VML's low-accuracy (EP) kernel reproduces a caught outlier bit for bit (README,
+  "Known limits"). One call per function on a one-element tensor runs on the calling thread alone
+  and settles the choice for the process.
 """
 
 from __future__ import annotations

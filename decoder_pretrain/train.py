@@ -143,10 +143,10 @@ def held_out_levels() -> dict[str, LevelSettings]:
 def mixed_fine_levels() -> dict[str, LevelSettings]:
     """``pretrain --recipe mixed-fine``: :func:`held_out_levels` with fine crops that take 50k and
     200k fitted points in turn (coarse and mid identical, so ``--level fine`` continues from a
-    default run's middle checkpoint and ``middle.pt``). Meets the fine ``decoders eval`` targets (0.9710 / 0.9013 on the protocol rooms,
-    shipped 0.9638 / 0.8889) and maps as well without moving objects, but worse with one (session 9,
-    rooms 0-7 x 3 run seeds: mean ATE 0.789 vs 0.768 cm static, 0.846 vs 0.774 cm moving object;
-    README), so it is not the default."""
+    default run's middle checkpoint and ``middle.pt``). Meets the fine ``decoders eval`` targets
+    (0.9710 / 0.9013 on the protocol rooms, shipped 0.9638 / 0.8889) and maps as well without
+    moving objects, but worse with one (session 9, rooms 0-7 x 3 run seeds: mean ATE 0.789 vs
+    0.768 cm static, 0.846 vs 0.774 cm moving object; README), so it is not the default."""
     levels = held_out_levels()
     fine = levels["fine"]
     return {**levels, "fine": replace(fine, fit=replace(fine.fit, region_points_cycle=(50_000, 200_000)))}

@@ -336,3 +336,11 @@ def test_region_points_cycle_gives_crops_their_counts_in_turn_and_mixed_fine_cha
     assert mixed["fine"].fit.region_points_cycle == (50_000, 200_000)
     assert settings_key(replace(mixed["fine"].fit, region_points_cycle=())) == settings_key(default["fine"].fit)
     assert "region_points_cycle" not in settings_key(default["fine"].fit)  # the shipped fine key is unchanged
+
+
+def test_the_cli_offers_every_recipe():
+    from nicepipe.decoder_pretrain.train import RECIPES
+    from nicepipe.pipeline.commands.pretrain import pretrain
+
+    option = next(p for p in pretrain.params if p.name == "recipe")
+    assert list(option.type.choices) == list(RECIPES) and option.default == next(iter(RECIPES))
