@@ -43,14 +43,15 @@ def test_every_vml_backed_function_is_warmed_up():
     header = os.path.join(os.path.dirname(torch.__file__), "include", "ATen", "cpu", "vml.h")
     if not os.path.exists(header):
         pytest.skip("this torch ships no ATen headers")
-    text = open(header).read()
+    with open(header) as f:
+        text = f.read()
     routed = set(re.findall(r"^IMPLEMENT_VML_MKL\((\w+),", text, flags=re.MULTILINE))
     assert routed, "no IMPLEMENT_VML_MKL lines: the header's layout changed, read it again"
     assert routed <= set(VML_OPS), f"not warmed up: {sorted(routed - set(VML_OPS))}"
     assert all(callable(getattr(torch, name)) for name in VML_OPS)
 
 
-def test_configure_torch_warms_vml_on_one_element_before_any_parallel_kernel():
+def test_configure_torch_warms_every_vml_op_on_one_element_in_both_precisions():
     code = (
         "import torch, nicepipe.runtime as r\n"
         "calls = []\n"
