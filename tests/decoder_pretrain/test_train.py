@@ -317,7 +317,6 @@ def test_region_points_cycle_gives_crops_their_counts_in_turn_and_mixed_fine_cha
     ``mixed-fine`` recipe is the default one with that cycle on the fine level alone, so its coarse
     and mid keys (and the shipped ``middle.pt``) stay valid."""
     from nicepipe.decoder_pretrain.fit_phase import FitPhase
-    from nicepipe.decoder_pretrain.record import settings_key
     from nicepipe.decoder_pretrain.train import RECIPES
     from nicepipe.pipeline.decoders import OccupancyDecoder
 
