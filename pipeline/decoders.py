@@ -88,6 +88,18 @@ def _init_linear(layer: nn.Linear, gain: float, generator: torch.Generator | Non
         layer.bias.zero_()
 
 
+def _init_linear_default(layer: nn.Linear, generator: torch.Generator | None) -> None:
+    """PyTorch's own ``nn.Linear`` initialisation (weights and bias U(-1/sqrt(fan_in), 1/sqrt(fan_in)),
+    i.e. Kaiming-uniform with a = sqrt(5)), from an explicit generator. The reference code's
+    per-layer feature projections (``fc_c``) are plain ``nn.Linear`` layers, not ``DenseLayer``s, and
+    their scale sets how fast a fresh grid fits through a random decoder (the no-prior baseline of
+    ``decoders eval``: Xavier weights there fit about 4 IoU points faster in 200 steps)."""
+    bound = 1.0 / math.sqrt(layer.weight.shape[1])
+    with torch.no_grad():
+        layer.weight.uniform_(-bound, bound, generator=generator)
+        layer.bias.uniform_(-bound, bound, generator=generator)
+
+
 class GaussianFourierEmbedding(nn.Module):
     """sin(p B) with a learnable B (3, m) ~ N(0, scale²) (reference code, after Tancik et al. 2020).
 
@@ -118,7 +130,7 @@ class _PointFeatureMLP(nn.Module):
         for layer in self.layers:
             _init_linear(layer, relu_gain, generator)
         for layer in self.feature_layers:
-            _init_linear(layer, 1.0, generator)
+            _init_linear_default(layer, generator)
         _init_linear(self.output, 1.0, generator)
 
     def forward(self, points: Tensor, features: Tensor, embedded: Tensor | None = None) -> Tensor:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -85,6 +86,23 @@ def test_initialisation_is_deterministic_for_a_seed():
     for (ka, va), (_, vb), (_, vc) in zip(a.state_dict().items(), b.state_dict().items(), c.state_dict().items()):
         assert torch.equal(va, vb), ka
     assert not all(torch.equal(va, vc) for va, vc in zip(a.state_dict().values(), c.state_dict().values()))
+
+
+def test_initialisation_follows_the_reference_layers():
+    """Hidden and output layers are the reference's DenseLayer (Xavier-uniform, zero bias); the
+    per-layer feature projections are its plain nn.Linear (U(+-1/sqrt(fan_in)) weights and bias):
+    their scale is what the random baseline of `decoders eval` fits with."""
+    for level, c_dim in (("middle", 32), ("fine", 64)):
+        net = OccupancyDecoder(level, generator=_gen(3)).net
+        bound = 1 / math.sqrt(c_dim)
+        w = torch.cat([layer.weight.detach().flatten() for layer in net.feature_layers])
+        b = torch.cat([layer.bias.detach() for layer in net.feature_layers])
+        assert w.abs().max() <= bound and w.abs().max() > 0.98 * bound
+        assert b.abs().max() <= bound and b.abs().max() > 0.9 * bound
+        assert float(w.std()) == pytest.approx(bound / math.sqrt(3), rel=0.05)  # uniform on [-bound, bound]
+        xavier = math.sqrt(2) * math.sqrt(6 / (93 + 32))
+        assert net.layers[0].weight.abs().max() <= xavier and net.layers[0].weight.abs().max() > 0.98 * xavier
+        assert all(float(layer.bias.abs().max()) == 0 for layer in net.layers)
 
 
 def test_gradient_reaches_features_and_points():
