@@ -130,9 +130,10 @@ def test_moving_object_keeps_ate_within_1_5x_of_static(static_run, static_seq, d
 
     Over three rooms (seeds 0-2), each pair in one bound, because a single 40-frame run at the
     test budget is chaotic: a 2 mm shift of the bound moves seed 0's static ATE between 1.29 and
-    1.68 cm. Measured (1 thread): static 1.30 / 1.30 / 0.96 cm, with the object 1.97 / 1.36 /
-    0.96 cm, 1.20x in all (seed 0 alone 1.51x); with session 3's free-space settings (3 latest
-    keyframes in tracking, the window alone in mapping, the exact projection) 1.33x."""
+    1.68 cm. Measured (1 thread, session 10's decoders): static 1.76 / 0.65 / 0.71 cm, with the
+    object 2.83 / 0.60 / 0.57 cm, 1.29x in all (seed 0 alone 1.61x; session 6's decoders and code:
+    1.30 / 1.30 / 0.96 and 1.97 / 1.36 / 0.96, 1.20x); with session 3's free-space settings (3
+    latest keyframes in tracking, the window alone in mapping, the exact projection) 1.33x."""
     static = [ate_cm(static_run, static_seq)[0]]
     dynamic = [ate_cm(dynamic_run[1], dynamic_run[0])[0]]
     for seed in (1, 2):
