@@ -41,6 +41,11 @@ OCCUPANCY_SCALE = 10.0
 OCCUPANCY_LEVELS = ("coarse", "middle", "fine")
 FILE_FORMAT = "nicepipe.decoder"
 FILE_VERSION = 1
+PROJECTION_INITS = ("reference", "xavier")
+"""How the point decoders' per-layer feature projections start: ``"reference"``, PyTorch's
+``nn.Linear`` initialisation as the reference code's ``fc_c`` (every decoder built at run time and
+the random baseline of ``decoders eval``); ``"xavier"``, Xavier-uniform weights with zero bias, where
+decoder pretraining starts (``decoder_pretrain.train.build_models`` says why)."""
 
 
 @dataclass(frozen=True)
@@ -117,8 +122,11 @@ class GaussianFourierEmbedding(nn.Module):
 class _PointFeatureMLP(nn.Module):
     """Point embedding through ``n_blocks`` ReLU layers, feature added per layer, one skip."""
 
-    def __init__(self, arch: DecoderArchitecture, c_dim: int, out_dim: int, generator: torch.Generator | None) -> None:
+    def __init__(self, arch: DecoderArchitecture, c_dim: int, out_dim: int, generator: torch.Generator | None,
+                 projection_init: str = "reference") -> None:
         super().__init__()
+        if projection_init not in PROJECTION_INITS:
+            raise NicepipeError(f"unknown feature projection initialisation {projection_init!r}; expected one of {PROJECTION_INITS}")
         h, e = arch.hidden_size, arch.fourier_features
         self.skip = arch.skip_block
         self.embedding = GaussianFourierEmbedding(e, arch.fourier_scale, generator)
@@ -130,7 +138,10 @@ class _PointFeatureMLP(nn.Module):
         for layer in self.layers:
             _init_linear(layer, relu_gain, generator)
         for layer in self.feature_layers:
-            _init_linear_default(layer, generator)
+            if projection_init == "reference":
+                _init_linear_default(layer, generator)
+            else:
+                _init_linear(layer, 1.0, generator)
         _init_linear(self.output, 1.0, generator)
 
     def forward(self, points: Tensor, features: Tensor, embedded: Tensor | None = None) -> Tensor:
@@ -205,7 +216,9 @@ class _FeatureOnlyMLP(nn.Module):
 class OccupancyDecoder(nn.Module):
     """One of f⁰ (``"coarse"``), f¹ (``"middle"``), f² (``"fine"``, residual); returns logits (N,)."""
 
-    def __init__(self, level: str, arch: DecoderArchitecture | None = None, generator: torch.Generator | None = None) -> None:
+    def __init__(self, level: str, arch: DecoderArchitecture | None = None, generator: torch.Generator | None = None,
+                 projection_init: str = "reference") -> None:
+        """``projection_init``: how the per-layer feature projections start (see :data:`PROJECTION_INITS`)."""
         super().__init__()
         if level not in OCCUPANCY_LEVELS:
             raise NicepipeError(f"unknown decoder level {level!r}; expected one of {OCCUPANCY_LEVELS}")
@@ -215,7 +228,7 @@ class OccupancyDecoder(nn.Module):
         if level == "coarse":
             self.net: nn.Module = _FeatureOnlyMLP(self.arch, c_dim, 1, generator)
         else:
-            self.net = _PointFeatureMLP(self.arch, c_dim, 1, generator)
+            self.net = _PointFeatureMLP(self.arch, c_dim, 1, generator, projection_init)
 
     @property
     def embedding(self) -> GaussianFourierEmbedding | None:

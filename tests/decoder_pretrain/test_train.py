@@ -27,7 +27,7 @@ from nicepipe.decoder_pretrain.train import (
     validation_batch,
 )
 from nicepipe.errors import NicepipeError
-from nicepipe.pipeline.decoders import default_weights_dir, load_decoder, load_pretrained, read_decoder_metadata
+from nicepipe.pipeline.decoders import OccupancyDecoder, default_weights_dir, load_decoder, load_pretrained, read_decoder_metadata
 from nicepipe.pipeline.grids import FeatureGrid
 
 
@@ -171,6 +171,15 @@ def test_fine_needs_the_middle_level(tmp_path):
         load_frozen_middle(tmp_path / "ckpt", tmp_path / "out", tiny_config())
 
 
+def test_pretraining_starts_from_xavier_projections():
+    """Pretraining starts its point decoders' feature projections Xavier-uniform with zero bias
+    (the shipped weights were trained so; `build_models` says why), not as run time does."""
+    for level in ("middle", "fine"):
+        _, decoder = build_models(level, tiny_config(1))
+        assert all(float(layer.bias.abs().max()) == 0 for layer in decoder.net.feature_layers)
+    assert any(float(layer.bias.abs().max()) > 0 for layer in OccupancyDecoder("middle").net.feature_layers)
+
+
 def _residual_mean(level_model: LevelModel, batch, seed: int) -> float:
     with torch.no_grad():
         _, mid_grids = level_model.logits(batch)
@@ -248,7 +257,6 @@ def test_held_out_points_teach_the_decoder_and_never_reach_the_grid(pools):
     its first step on the held-out batch's gradient (Adam's first update is lr * g / (|g| + eps))."""
     from nicepipe.decoder_pretrain.fit_phase import FitPhase, _generator
     from nicepipe.decoder_pretrain.train import occupancy_bce
-    from nicepipe.pipeline.decoders import OccupancyDecoder
 
     pool, _ = pools
     s = FitPhaseSettings(steps=2, slots=1, batch=256, region_points=1200, held_out_points=600, grid_life=10, decoder_lr=1e-3)

@@ -105,6 +105,19 @@ def test_initialisation_follows_the_reference_layers():
         assert all(float(layer.bias.abs().max()) == 0 for layer in net.layers)
 
 
+def test_xavier_projections_are_where_pretraining_starts():
+    """``projection_init="xavier"``: the feature projections as every other layer, Xavier-uniform
+    with zero bias (session 9's decoders started so); what is drawn before them is the same."""
+    ref, xav = (OccupancyDecoder("middle", generator=_gen(4), projection_init=k).net for k in ("reference", "xavier"))
+    bound = math.sqrt(6 / (32 + 32))
+    w = torch.cat([layer.weight.detach().flatten() for layer in xav.feature_layers])
+    assert w.abs().max() <= bound and w.abs().max() > 0.98 * bound
+    assert all(float(layer.bias.abs().max()) == 0 for layer in xav.feature_layers)
+    assert torch.equal(ref.layers[0].weight, xav.layers[0].weight) and torch.equal(ref.embedding.B, xav.embedding.B)
+    with pytest.raises(NicepipeError, match="projection"):
+        OccupancyDecoder("middle", projection_init="kaiming")
+
+
 def test_gradient_reaches_features_and_points():
     dec = OccupancyDecoder("middle", generator=_gen(7))
     pts = torch.rand(20, 3, requires_grad=True)

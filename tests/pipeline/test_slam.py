@@ -130,8 +130,8 @@ def test_moving_object_keeps_ate_within_1_5x_of_static(static_run, static_seq, d
 
     Over three rooms (seeds 0-2), each pair in one bound, because a single 40-frame run at the
     test budget is chaotic: a 2 mm shift of the bound moves seed 0's static ATE between 1.29 and
-    1.68 cm. Measured (1 thread, session 10's decoders): static 1.76 / 0.65 / 0.71 cm, with the
-    object 2.83 / 0.60 / 0.57 cm, 1.29x in all (seed 0 alone 1.61x; session 6's decoders and code:
+    1.68 cm. Measured (1 thread, session 10's code): static 1.53 / 0.72 / 0.80 cm, with the
+    object 1.64 / 0.69 / 0.64 cm, 0.97x in all (seed 0 alone 1.08x; session 6's decoders and code:
     1.30 / 1.30 / 0.96 and 1.97 / 1.36 / 0.96, 1.20x); with session 3's free-space settings (3
     latest keyframes in tracking, the window alone in mapping, the exact projection) 1.33x."""
     static = [ate_cm(static_run, static_seq)[0]]
@@ -176,7 +176,7 @@ def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
     """Frames 16-59 dropped (1.5 s; the camera moves 70 cm in the gap): the gap is logged on the
     first frame after it, which starts from ICP against the earlier frames and is tracked with
     ``gap_iters_factor`` times the iterations, and the frames after it are as accurate as those
-    before. Measured (seed 3): ATE 1.34 cm on 1 thread (as here), frames after the gap 2.0-4.6 cm
+    before. Measured (seed 3): ATE 1.49 cm on 1 thread (as here; 1.34 before session 10), frames after the gap 2.0-4.6 cm
     from the truth (unaligned), 2.62 cm on 2 threads; starting from the last pose instead
     (``tracking.gap_start=last``, session 3) lost track: ATE 75 cm."""
     seq_path = make_sequence(tmp_path, "room", 72, layout="cofusion", seed=3, drop=(16, 60))
