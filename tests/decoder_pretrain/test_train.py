@@ -176,8 +176,8 @@ def test_pretraining_starts_from_xavier_projections():
     (the shipped weights were trained so; `build_models` says why), not as run time does."""
     for level in ("middle", "fine"):
         _, decoder = build_models(level, tiny_config(1))
-        assert all(float(layer.bias.abs().max()) == 0 for layer in decoder.net.feature_layers)
-    assert any(float(layer.bias.abs().max()) > 0 for layer in OccupancyDecoder("middle").net.feature_layers)
+        assert all(float(layer.bias.detach().abs().max()) == 0 for layer in decoder.net.feature_layers)
+    assert any(float(layer.bias.detach().abs().max()) > 0 for layer in OccupancyDecoder("middle").net.feature_layers)
 
 
 def _residual_mean(level_model: LevelModel, batch, seed: int) -> float:

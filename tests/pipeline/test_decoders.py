@@ -102,7 +102,7 @@ def test_initialisation_follows_the_reference_layers():
         assert float(w.std()) == pytest.approx(bound / math.sqrt(3), rel=0.05)  # uniform on [-bound, bound]
         xavier = math.sqrt(2) * math.sqrt(6 / (93 + 32))
         assert net.layers[0].weight.abs().max() <= xavier and net.layers[0].weight.abs().max() > 0.98 * xavier
-        assert all(float(layer.bias.abs().max()) == 0 for layer in net.layers)
+        assert all(float(layer.bias.detach().abs().max()) == 0 for layer in net.layers)
 
 
 def test_xavier_projections_are_where_pretraining_starts():
@@ -112,7 +112,7 @@ def test_xavier_projections_are_where_pretraining_starts():
     bound = math.sqrt(6 / (32 + 32))
     w = torch.cat([layer.weight.detach().flatten() for layer in xav.feature_layers])
     assert w.abs().max() <= bound and w.abs().max() > 0.98 * bound
-    assert all(float(layer.bias.abs().max()) == 0 for layer in xav.feature_layers)
+    assert all(float(layer.bias.detach().abs().max()) == 0 for layer in xav.feature_layers)
     assert torch.equal(ref.layers[0].weight, xav.layers[0].weight) and torch.equal(ref.embedding.B, xav.embedding.B)
     with pytest.raises(NicepipeError, match="projection"):
         OccupancyDecoder("middle", projection_init="kaiming")
