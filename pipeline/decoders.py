@@ -98,7 +98,7 @@ def _init_linear_default(layer: nn.Linear, generator: torch.Generator | None) ->
     i.e. Kaiming-uniform with a = sqrt(5)), from an explicit generator. The reference code's
     per-layer feature projections (``fc_c``) are plain ``nn.Linear`` layers, not ``DenseLayer``s, and
     their scale sets how fast a fresh grid fits through a random decoder (the no-prior baseline of
-    ``decoders eval``: Xavier weights there fit about 4 IoU points faster in 200 steps)."""
+    ``decoders eval``: with Xavier weights there the mid fit reaches 0.872 IoU in 200 steps, with these 0.851)."""
     bound = 1.0 / math.sqrt(layer.weight.shape[1])
     with torch.no_grad():
         layer.weight.uniform_(-bound, bound, generator=generator)
@@ -125,8 +125,6 @@ class _PointFeatureMLP(nn.Module):
     def __init__(self, arch: DecoderArchitecture, c_dim: int, out_dim: int, generator: torch.Generator | None,
                  projection_init: str = "reference") -> None:
         super().__init__()
-        if projection_init not in PROJECTION_INITS:
-            raise NicepipeError(f"unknown feature projection initialisation {projection_init!r}; expected one of {PROJECTION_INITS}")
         h, e = arch.hidden_size, arch.fourier_features
         self.skip = arch.skip_block
         self.embedding = GaussianFourierEmbedding(e, arch.fourier_scale, generator)
@@ -222,6 +220,8 @@ class OccupancyDecoder(nn.Module):
         super().__init__()
         if level not in OCCUPANCY_LEVELS:
             raise NicepipeError(f"unknown decoder level {level!r}; expected one of {OCCUPANCY_LEVELS}")
+        if projection_init not in PROJECTION_INITS:
+            raise NicepipeError(f"unknown feature projection initialisation {projection_init!r}; expected one of {PROJECTION_INITS}")
         self.level = level
         self.arch = arch or DecoderArchitecture()
         c_dim = self.arch.input_features(level)

@@ -114,8 +114,9 @@ def test_xavier_projections_are_where_pretraining_starts():
     assert w.abs().max() <= bound and w.abs().max() > 0.98 * bound
     assert all(float(layer.bias.detach().abs().max()) == 0 for layer in xav.feature_layers)
     assert torch.equal(ref.layers[0].weight, xav.layers[0].weight) and torch.equal(ref.embedding.B, xav.embedding.B)
-    with pytest.raises(NicepipeError, match="projection"):
-        OccupancyDecoder("middle", projection_init="kaiming")
+    for level in ("coarse", "middle"):
+        with pytest.raises(NicepipeError, match="projection"):
+            OccupancyDecoder(level, projection_init="kaiming")
 
 
 def test_gradient_reaches_features_and_points():
