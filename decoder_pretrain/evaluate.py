@@ -17,9 +17,13 @@ The fixed protocol (issue 3), seeded and the same for every weights folder:
   (mid features keep their moments, fine features join), as run-time mapping's one optimiser
   spans its stages; a fresh Adam would first move every converged mid feature by about the
   learning rate.
-* Reference for the fine stage: the mid alone, continued from where the fine stage starts for as
-  many steps with the same batches (``iou_mid_alone``, ``iou_near_mid_alone`` in the fine entry):
-  what the fine grid adds beyond more mid steps. It leaves every other figure unchanged.
+* References for the fine stage, each continued from where the fine stage starts for as many steps
+  with the same batches, leaving every other figure unchanged: the mid alone (``iou_mid_alone``,
+  ``iou_near_mid_alone`` in the fine entry), what the fine grid adds beyond more mid steps; and mid
+  + fine with the fine features at run-time mapping's rate relative to the mid's
+  (``iou_mapping_rate``, ``iou_near_mapping_rate``): the protocol moves the fine features as fast
+  as the mid ones, NICE-SLAM's mapping 20 times slower (``mapping.lr_fine`` 5e-3 beside
+  ``lr_middle`` 0.1).
 * Baseline: the same with randomly initialised frozen decoders of the same architecture.
 * Zero-residual error: max |f²(p, [φ¹, 0])| over the room's uniform test points with mid
   features taken from the fitted mid grid, from N(0, 0.01²) (its initialisation) and from
@@ -35,7 +39,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,8 +52,15 @@ from nicepipe.decoder_pretrain.train import occupancy_bce
 from nicepipe.datasets.synthetic_scene import Room, generate_room
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import OCCUPANCY_LEVELS, DecoderArchitecture, OccupancyDecoder, load_pretrained
-from nicepipe.pipeline.grids import FeatureGrid, SceneGrids
+from nicepipe.pipeline.grids import SceneGrids
 from nicepipe.runtime import flush_denormals
+
+
+def _mapping_fine_ratio() -> float:
+    from nicepipe.pipeline.config import MappingConfig
+
+    mapping = MappingConfig()
+    return mapping.lr_fine / mapping.lr_middle
 
 
 @dataclass(frozen=True)
@@ -74,11 +85,14 @@ class EvalProtocol:
     """Near-surface points lie within this distance (m) of a surface."""
     seed: int = 0
     """Seeds the points, the batches, the grid initialisation and the random baseline decoders."""
+    mapping_fine_ratio: float = field(default_factory=_mapping_fine_ratio)
+    """The "mapping rate" reference fit moves the fine features at ``lr`` times this: mapping's
+    ``lr_fine / lr_middle`` (run-config defaults, 5e-3 / 0.1). It changes no protocol figure."""
 
     def __post_init__(self) -> None:
         if not 0 < self.short_iters <= self.standard_iters:
             raise NicepipeError(f"decoders eval: need 0 < short_iters <= standard_iters, got {self.short_iters}, {self.standard_iters}")
-        if self.rooms <= 0 or self.batch <= 0 or self.test_points < 2 or self.fit_pool < self.batch:
+        if self.rooms <= 0 or self.batch <= 0 or self.test_points < 2 or self.fit_pool < self.batch or not self.mapping_fine_ratio > 0:
             raise NicepipeError(f"decoders eval: invalid protocol sizes {asdict(self)}")
 
 
@@ -225,7 +239,8 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
             opt = torch.optim.Adam([grids.coarse.features], lr=p.lr)
         else:
             if stage == "fine":
-                before_fine = (grids.middle.features.detach().clone(), copy.deepcopy(mid_opt.state_dict()), gen.get_state())
+                before_fine = (grids.middle.features.detach().clone(), grids.fine.features.detach().clone(),
+                               copy.deepcopy(mid_opt.state_dict()), gen.get_state())
                 mid_opt.add_param_group({"params": [grids.fine.features]})
             opt = mid_opt
         params = [t for group in opt.param_groups for t in group["params"]]
@@ -235,7 +250,8 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
         for t in params:
             t.requires_grad_(False)
         if stage == "fine":
-            _mid_alone_reference(fit, pool.occupied, grids.middle, before_fine, p, gen, record("middle", MID_ALONE))
+            _reference_fit(fit, pool.occupied, grids, before_fine, p, gen, record("middle", MID_ALONE), fine_lr=None)
+            _reference_fit(fit, pool.occupied, grids, before_fine, p, gen, record("fine", MAPPING_RATE), fine_lr=p.lr * p.mapping_fine_ratio)
 
     # zero-residual error of the fine decoder, mid features from the fitted grid and two random sets
     with torch.no_grad():
@@ -249,26 +265,36 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
 
 MID_ALONE = "middle_alone"
 """Counts key of the reference fit: the mid alone, continued for the fine stage's budget."""
+MAPPING_RATE = "fine_mapping_rate"
+"""Counts key of the reference fit: mid + fine with the fine features at mapping's relative rate."""
 
 
-def _mid_alone_reference(fit: _Field, labels: Tensor, middle: FeatureGrid, before_fine: tuple[Tensor, dict, Tensor],
-                         p: EvalProtocol, gen: torch.Generator, on_budget) -> None:  # noqa: ANN001
-    """What the fine stage adds: the mid fit continued alone from where the fine stage started,
-    with the same batches, for as many steps. Leaves the mid grid and ``gen`` as the fine stage
-    left them, so every other figure is the same with or without this reference."""
-    after_features, after_gen = middle.features.detach().clone(), gen.get_state()
-    features, opt_state, gen_state = before_fine
+def _reference_fit(fit: _Field, labels: Tensor, grids: SceneGrids, before_fine: tuple[Tensor, Tensor, dict, Tensor],
+                   p: EvalProtocol, gen: torch.Generator, on_budget, fine_lr: float | None) -> None:  # noqa: ANN001
+    """A fit from where the fine stage started, with the same batches for as many steps: the mid
+    alone (``fine_lr`` None) or mid + fine with the fine features at ``fine_lr``. Leaves the grids
+    and ``gen`` as the fine stage left them, so every other figure is the same with or without it."""
+    after = (grids.middle.features.detach().clone(), grids.fine.features.detach().clone(), gen.get_state())
+    mid_features, fine_features, opt_state, gen_state = before_fine
     with torch.no_grad():
-        middle.features.copy_(features)
-    opt = torch.optim.Adam([middle.features], lr=p.lr)
+        grids.middle.features.copy_(mid_features)
+        grids.fine.features.copy_(fine_features)
+    opt = torch.optim.Adam([grids.middle.features], lr=p.lr)
     opt.load_state_dict(copy.deepcopy(opt_state))
+    params = [grids.middle.features]
+    if fine_lr is not None:
+        opt.add_param_group({"params": [grids.fine.features], "lr": fine_lr})
+        params.append(grids.fine.features)
     gen.set_state(gen_state)
-    middle.features.requires_grad_(True)
-    _fit(fit, labels, "middle", opt, p.standard_iters, p.short_iters, p.batch, gen, on_budget)
-    middle.features.requires_grad_(False)
+    for t in params:
+        t.requires_grad_(True)
+    _fit(fit, labels, "middle" if fine_lr is None else "fine", opt, p.standard_iters, p.short_iters, p.batch, gen, on_budget)
+    for t in params:
+        t.requires_grad_(False)
     with torch.no_grad():
-        middle.features.copy_(after_features)
-    gen.set_state(after_gen)
+        grids.middle.features.copy_(after[0])
+        grids.fine.features.copy_(after[1])
+    gen.set_state(after[2])
 
 
 def random_decoders(seed: int, arch: DecoderArchitecture | None = None) -> dict[str, OccupancyDecoder]:
@@ -293,7 +319,7 @@ def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProto
     rooms = [generate_room(s) for s in held_out_room_seeds(p.rooms)]
     counts = _Counts()
     zero: list[dict[str, float]] = []
-    bar = progress(total=len(rooms) * 2 * 4 * 2, desc="decoders eval", unit="fit")
+    bar = progress(total=len(rooms) * 2 * 5 * 2, desc="decoders eval", unit="fit")
     for i, room in enumerate(rooms):
         points = room_points(room, p, i)
         zero.append(_evaluate_room(room, points, pretrained, "pretrained", p, counts, i, bar, device))
@@ -307,9 +333,11 @@ def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProto
             entry["iou_near" + suffix] = counts.iou((what, stage, "standard/near"))
             entry["iou_short" + suffix] = counts.iou((what, stage, "short/uniform"))
             entry["iou_short_near" + suffix] = counts.iou((what, stage, "short/near"))
-            if stage == "fine":  # the reference: the mid alone for the fine stage's steps
+            if stage == "fine":  # the references, both for the fine stage's steps
                 entry["iou_mid_alone" + suffix] = counts.iou((what, MID_ALONE, "standard/uniform"))
                 entry["iou_near_mid_alone" + suffix] = counts.iou((what, MID_ALONE, "standard/near"))
+                entry["iou_mapping_rate" + suffix] = counts.iou((what, MAPPING_RATE, "standard/uniform"))
+                entry["iou_near_mapping_rate" + suffix] = counts.iou((what, MAPPING_RATE, "standard/near"))
         levels[stage] = entry
     folder = Path(weights_dir) if weights_dir is not None else None
     return {
@@ -349,6 +377,9 @@ def format_report(result: dict[str, Any]) -> str:
     lines.append(f"fine stage vs the mid alone for as many steps: iou {f['iou']:.4f} vs {f['iou_mid_alone']:.4f}, "
                  f"near {f['iou_near']:.4f} vs {f['iou_near_mid_alone']:.4f} (random: {f['iou_random']:.4f} vs "
                  f"{f['iou_mid_alone_random']:.4f}, {f['iou_near_random']:.4f} vs {f['iou_near_mid_alone_random']:.4f})")
+    lines.append(f"fine stage with the fine features at mapping's rate (x{result['protocol']['mapping_fine_ratio']:g}): "
+                 f"iou {f['iou_mapping_rate']:.4f}, near {f['iou_near_mapping_rate']:.4f} (random: "
+                 f"{f['iou_mapping_rate_random']:.4f}, {f['iou_near_mapping_rate_random']:.4f})")
     lines.append(f"zero-residual max |f2(p, [phi1, 0])| = {result['zero_residual_max']:.3g}")
     lines += [f"  {'ok  ' if ok else 'FAIL'} {name}" for name, ok in result["targets"].items()]
     return "\n".join(lines)

@@ -69,7 +69,8 @@ def test_baseline_decoders_as_weights_give_the_baseline_numbers(tmp_path):
     res = evaluate_decoders(folder, TINY)
     assert set(res["levels"]) == {"coarse", "middle", "fine"}
     for entry in res["levels"].values():
-        for key in ("iou", "iou_near", "iou_short") + (("iou_mid_alone", "iou_near_mid_alone") if "iou_mid_alone" in entry else ()):
+        refs = ("iou_mid_alone", "iou_near_mid_alone", "iou_mapping_rate", "iou_near_mapping_rate") if "iou_mid_alone" in entry else ()
+        for key in ("iou", "iou_near", "iou_short") + refs:
             assert 0.0 <= entry[key] <= 1.0
             assert entry[key] == entry[key + "_random"]
     assert res["zero_residual_max"] > 0  # a random fine decoder is no zero-residual decoder
@@ -87,8 +88,27 @@ def test_a_zero_fine_decoder_scores_exactly_the_mid_alone_reference(tmp_path):
     res = evaluate_decoders(_save(decoders, tmp_path), TINY)
     fine = res["levels"]["fine"]
     assert fine["iou"] == fine["iou_mid_alone"] and fine["iou_near"] == fine["iou_near_mid_alone"]
+    assert fine["iou_mapping_rate"] == fine["iou_mid_alone"] and fine["iou_near_mapping_rate"] == fine["iou_near_mid_alone"]
     assert f"iou {fine['iou']:.4f} vs {fine['iou_mid_alone']:.4f}" in format_report(res)
     assert fine["iou_random"] != fine["iou_mid_alone_random"] or fine["iou_near_random"] != fine["iou_near_mid_alone_random"]
+
+
+def test_mapping_rate_reference_at_the_protocol_rate_is_the_fine_stage(tmp_path):
+    """Known answer for the second reference: with the fine features at the protocol's own rate it
+    replays the fine stage bit for bit (same start, optimiser state and batches); at mapping's rate
+    it differs, and no other figure depends on the rate."""
+    folder = _save(random_decoders(77), tmp_path)
+    same = evaluate_decoders(folder, replace(TINY, mapping_fine_ratio=1.0))
+    slow = evaluate_decoders(folder, TINY)
+    assert TINY.mapping_fine_ratio == pytest.approx(0.05)  # run config: lr_fine 5e-3 beside lr_middle 0.1
+    f, g = same["levels"]["fine"], slow["levels"]["fine"]
+    assert f["iou_mapping_rate"] == f["iou"] and f["iou_near_mapping_rate"] == f["iou_near"]
+    assert (g["iou_mapping_rate"], g["iou_near_mapping_rate"]) != (g["iou"], g["iou_near"])
+    rate_keys = {k for k in f if "mapping_rate" in k}
+    for level in ("coarse", "middle", "fine"):
+        a, b = same["levels"][level], slow["levels"][level]
+        assert {k: v for k, v in a.items() if k not in rate_keys} == {k: v for k, v in b.items() if k not in rate_keys}
+    assert "mapping's rate (x0.05)" in format_report(slow)
 
 
 def test_other_decoders_give_other_numbers_and_fitting_improves(tmp_path):
