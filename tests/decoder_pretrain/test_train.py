@@ -251,6 +251,26 @@ def test_exact_residual_is_zero_for_a_zero_fine_feature_and_still_learns(pools, 
     assert json.loads((tmp_path / "out" / "pretrain.json").read_text())["levels"]["fine"]["metrics"]["zero_residual_max"] == 0.0
 
 
+def test_the_shipped_exact_residual_scales_with_the_fine_feature():
+    """What README's reading of the fine-rate reference rests on: the shipped fine decoder is a
+    bias-free ReLU network of the fine feature alone, so f2(p, [phi1, k phi2]) = k f2(p', [phi1', phi2])
+    for k > 0 whatever the points and mid features (scaling it equals scaling its grid's Adam rate)."""
+    fine = load_pretrained()["fine"]
+    gen = torch.Generator().manual_seed(4)
+    phi2 = torch.randn(3000, 32, generator=gen)
+    def residual(scale: float) -> torch.Tensor:
+        points = torch.randn(3000, 3, generator=gen) * 4.0
+        mid = torch.randn(3000, 32, generator=gen)
+        with torch.no_grad():
+            return fine(points, torch.cat([mid, scale * phi2], dim=1))
+    base = residual(1.0)
+    assert base.abs().max() > 1e-3
+    assert torch.equal(residual(1.0), base)  # other points and mid features: the same residual, bit for bit
+    for k in (0.05, 3.0):
+        assert torch.allclose(residual(k), k * base, rtol=1e-4, atol=1e-5 * k)  # float32 rounding through 5 layers
+    assert not torch.allclose(residual(-1.0), -base)  # positively, not linearly, homogeneous
+
+
 def test_held_out_points_teach_the_decoder_and_never_reach_the_grid(pools):
     """With ``held_out_points``, a crop's labelled points split into the grid's and the decoder's:
     one step moves the grid as Adam's first step on the fitted batch's gradient and the decoder as
