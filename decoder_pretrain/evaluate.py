@@ -187,7 +187,11 @@ class _Field:
 def _fit(fit: _Field, labels: Tensor, stage: str, opt: torch.optim.Adam, iters: int, short: int, batch: int,
          generator: torch.Generator, on_budget) -> None:  # noqa: ANN001
     """``iters`` steps of ``opt`` on ``batch`` random pool points; ``on_budget(step)`` is called
-    after ``short`` and after ``iters`` steps."""
+    after ``short`` and after ``iters`` steps. Only ``opt``'s features take gradients, and only
+    while it runs (the grids are kept frozen otherwise)."""
+    params = [t for group in opt.param_groups for t in group["params"]]
+    for t in params:
+        t.requires_grad_(True)
     n = labels.shape[0]
     target = labels.to(torch.float32)
     for step in range(1, iters + 1):
@@ -198,6 +202,8 @@ def _fit(fit: _Field, labels: Tensor, stage: str, opt: torch.optim.Adam, iters: 
         opt.step()
         if step in (short, iters):
             on_budget(step)
+    for t in params:
+        t.requires_grad_(False)
 
 
 def room_points(room: Room, protocol: EvalProtocol, room_index: int) -> tuple[LabelledPoints, LabelledPoints]:
@@ -243,12 +249,7 @@ def _evaluate_room(room: Room, points: tuple[LabelledPoints, LabelledPoints], de
                                copy.deepcopy(mid_opt.state_dict()), gen.get_state())
                 mid_opt.add_param_group({"params": [grids.fine.features]})
             opt = mid_opt
-        params = [t for group in opt.param_groups for t in group["params"]]
-        for t in params:
-            t.requires_grad_(True)
         _fit(fit, pool.occupied, stage, opt, p.standard_iters, p.short_iters, p.batch, gen, record(stage))
-        for t in params:
-            t.requires_grad_(False)
         if stage == "fine":
             _reference_fit(fit, pool.occupied, grids, before_fine, p, gen, record("middle", MID_ALONE), fine_lr=None)
             _reference_fit(fit, pool.occupied, grids, before_fine, p, gen, record("fine", MAPPING_RATE), fine_lr=p.lr * p.mapping_fine_ratio)
@@ -281,16 +282,10 @@ def _reference_fit(fit: _Field, labels: Tensor, grids: SceneGrids, before_fine: 
         grids.fine.features.copy_(fine_features)
     opt = torch.optim.Adam([grids.middle.features], lr=p.lr)
     opt.load_state_dict(copy.deepcopy(opt_state))
-    params = [grids.middle.features]
     if fine_lr is not None:
         opt.add_param_group({"params": [grids.fine.features], "lr": fine_lr})
-        params.append(grids.fine.features)
     gen.set_state(gen_state)
-    for t in params:
-        t.requires_grad_(True)
     _fit(fit, labels, "middle" if fine_lr is None else "fine", opt, p.standard_iters, p.short_iters, p.batch, gen, on_budget)
-    for t in params:
-        t.requires_grad_(False)
     with torch.no_grad():
         grids.middle.features.copy_(after[0])
         grids.fine.features.copy_(after[1])
