@@ -137,6 +137,31 @@ def wait_policy() -> str:
     return ", ".join(parts) or "libgomp default"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; the platform's processor string elsewhere)."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine() -> dict[str, object]:
+    """Where a result was computed, for the records beside it. Float results of the same code,
+    config and seed are bit-identical on one machine, not across CPUs: the SIMD level torch and
+    MKL pick (``cpu_capability``) changes the rounding, and a long optimisation amplifies it
+    (``decoders eval``'s IoU figures moved by up to 0.007 between two machines, README)."""
+    import torch
+
+    return {"cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cpu_count": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+
+
 def apply() -> None:
     """Everything that must happen before torch is imported; runs on ``import nicepipe``."""
     choose_wait_policy()

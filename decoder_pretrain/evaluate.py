@@ -53,7 +53,7 @@ from nicepipe.datasets.synthetic_scene import Room, generate_room
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import OCCUPANCY_LEVELS, DecoderArchitecture, OccupancyDecoder, load_pretrained
 from nicepipe.pipeline.grids import SceneGrids
-from nicepipe.runtime import flush_denormals
+from nicepipe.runtime import flush_denormals, machine
 
 
 def _mapping_fine_ratio() -> float:
@@ -342,6 +342,7 @@ def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProto
         "rooms": held_out_room_seeds(p.rooms),
         "protocol": asdict(p),
         "targets": check_targets(levels, max(z["zero_residual_max"] for z in zero)),
+        "machine": machine(),
     }
 
 
@@ -376,5 +377,8 @@ def format_report(result: dict[str, Any]) -> str:
                  f"iou {f['iou_mapping_rate']:.4f}, near {f['iou_near_mapping_rate']:.4f} (random: "
                  f"{f['iou_mapping_rate_random']:.4f}, {f['iou_near_mapping_rate_random']:.4f})")
     lines.append(f"zero-residual max |f2(p, [phi1, 0])| = {result['zero_residual_max']:.3g}")
+    if "machine" in result:  # figures are bit-reproducible on one CPU type, not across (nicepipe.runtime.machine)
+        m = result["machine"]
+        lines.append(f"computed on: {m['cpu']} ({m['cpu_capability']}), torch {m['torch']}, {m['torch_threads']} threads")
     lines += [f"  {'ok  ' if ok else 'FAIL'} {name}" for name, ok in result["targets"].items()]
     return "\n".join(lines)

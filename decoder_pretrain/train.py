@@ -57,6 +57,7 @@ from nicepipe.pipeline.decoders import (
     save_decoder,
 )
 from nicepipe.pipeline.grids import FeatureGrid
+from nicepipe.runtime import machine
 
 CHECKPOINT_FORMAT = "nicepipe.pretrain.checkpoint"
 LEVEL_INDEX = {lvl: i for i, lvl in enumerate(OCCUPANCY_LEVELS)}
@@ -638,6 +639,7 @@ def pretrain(
         "torch": torch.__version__,
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
+        "machine": machine(),
     }
     results: dict[str, LevelResult] = {}
     for level in order:

@@ -7,7 +7,7 @@ import sys
 
 import torch
 
-from nicepipe.runtime import flush_denormals
+from nicepipe.runtime import flush_denormals, machine
 
 TINY = 1e-40  # a float32 denormal
 
@@ -68,3 +68,13 @@ def test_configure_torch_warms_every_vml_op_on_one_element_in_both_precisions():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["True"]
+
+
+def test_machine_names_the_cpu_and_the_torch_that_computed_a_result():
+    m = machine()
+    assert m["cpu"] and m["cpu"] != "unknown"
+    assert m["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert m["torch"] == torch.__version__ and m["torch_threads"] == torch.get_num_threads()
+    import json
+
+    json.dumps(m)

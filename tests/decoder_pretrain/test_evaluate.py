@@ -75,6 +75,8 @@ def test_baseline_decoders_as_weights_give_the_baseline_numbers(tmp_path):
             assert entry[key] == entry[key + "_random"]
     assert res["zero_residual_max"] > 0  # a random fine decoder is no zero-residual decoder
     assert res["targets"]["zero_residual<1e-3"] is False
+    assert res["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert f"computed on: {res['machine']['cpu']}" in format_report(res)
     json.dumps(res)
 
 

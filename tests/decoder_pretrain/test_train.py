@@ -232,6 +232,7 @@ def test_cli_pretrain_all_tiny(nicepipe, tmp_path):
     assert record["seed"] == 0 and "pretrain" in record["command"]
     assert all(record["levels"][lvl]["iterations"] == 2 for lvl in ("coarse", "middle", "fine"))
     assert "code_version" in record
+    assert record["machine"]["torch_threads"] == 1 and record["machine"]["cpu_capability"]  # where it ran (figures are per CPU)
     bad = nicepipe("pretrain", "--level", "fine", "--iters", "2", "--rooms", "1", "--out", tmp_path / "empty", "--seed", "7")
     assert bad.exit_code == 1 and "--level middle" in bad.stderr
 
