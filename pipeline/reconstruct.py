@@ -27,6 +27,7 @@ from nicepipe.pipeline.config import RunConfig, config_yaml, load_saved_config
 from nicepipe.pipeline.decoders import OccupancyDecoder, load_pretrained
 from nicepipe.pipeline.scene import SceneModel
 from nicepipe.pipeline.scheduler import FrameRecord, Scheduler
+from nicepipe.runtime import machine
 
 log = logging.getLogger(__name__)
 
@@ -148,6 +149,7 @@ def reconstruct(
             "python": platform.python_version(),
             "device": str(device),
             "threads": torch.get_num_threads(),  # CPU results are bit-identical only at the same count
+            "machine": machine(),  # ... and on the same CPU type (nicepipe.runtime.machine)
         }
         write_text_atomic(run_dir / "run.json", json.dumps(meta, indent=2))
         write_text_atomic(log_path, "")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -75,6 +76,4 @@ def test_machine_names_the_cpu_and_the_torch_that_computed_a_result():
     assert m["cpu"] and m["cpu"] != "unknown"
     assert m["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert m["torch"] == torch.__version__ and m["torch_threads"] == torch.get_num_threads()
-    import json
-
     json.dumps(m)

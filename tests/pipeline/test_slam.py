@@ -100,7 +100,8 @@ def test_end_to_end_accuracy_outputs_and_schedule(static_run, static_seq, other_
     assert [r["mapped"] for r in rows] == [j == 0 or j % every == 0 or j == 39 for j in range(40)]
     assert all(r["tracked"] for r in rows[1:])
     assert (static_run / "config.yaml").is_file() and list((static_run / "checkpoints").glob("frame_*.pt"))
-    assert json.loads((static_run / "run.json").read_text())["threads"] == torch.get_num_threads()  # results depend on it
+    meta = json.loads((static_run / "run.json").read_text())
+    assert meta["threads"] == torch.get_num_threads() and meta["machine"]["cpu"]  # results depend on both
 
 
 def run_bound(run: Path) -> str:
