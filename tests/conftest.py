@@ -13,8 +13,28 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("NICEPIPE_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 # One thread: small torch work on 2 shared cores runs several times faster without OpenMP fan-out,
-# and results do not depend on the thread count chosen by the machine.
+# and results do not depend on the thread count chosen by the machine. The suite runs one such
+# process per core instead (pytest-xdist, ``-n auto`` in pyproject.toml).
 torch.set_num_threads(1)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Plan the parallel run (``--dist loadgroup``): each test file is one unit of work, so its
+    module fixtures (a SLAM run, a reconstruction) are computed once, unless a test names its own
+    ``xdist_group``; units that hold a slow test go first, so that the longest ones do not start
+    last. Files stay contiguous, so a run without xdist keeps each module's fixtures too."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+
+    def group_of(item: pytest.Item) -> str:
+        mark = item.get_closest_marker("xdist_group")
+        return str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+
+    group = {id(item): group_of(item) for item in items}
+    slow_groups = {group[id(item)] for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: group[id(item)] not in slow_groups)
 
 
 @pytest.fixture

@@ -170,6 +170,7 @@ FORWARD_SEED = 7  # the synthetic room whose camera path runs toward the scene
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("test_camera_moving_toward_the_scene_keeps_track")  # no module fixture to share: may run beside the others
 def test_camera_moving_toward_the_scene_keeps_track(tmp_path):
     """Seed 7's camera moves mostly along its own viewing axis. With the same sample depths in
     every iteration (``tracking.perturb=false mapping.perturb=false``, the reference code's choice)
@@ -188,6 +189,7 @@ def test_camera_moving_toward_the_scene_keeps_track(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("test_frame_loss_is_detected_and_tracking_recovers")  # no module fixture to share: may run beside the others
 def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
     """Frames 16-59 dropped (1.5 s; the camera moves 70 cm in the gap): the gap is logged on the
     first frame after it, which starts from ICP against the earlier frames and is tracked with
@@ -212,6 +214,7 @@ def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("test_same_seed_same_trajectory_and_resume")  # no module fixture to share: may run beside the others
 def test_same_seed_same_trajectory_and_resume(static_seq, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     run_slam(static_seq, a, frames=list(range(12)))
