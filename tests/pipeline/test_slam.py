@@ -214,7 +214,7 @@ def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("test_same_seed_same_trajectory_and_resume")  # no module fixture to share: may run beside the others
+@pytest.mark.xdist_group("test_same_seed_same_trajectory_and_resume")  # shares only static_seq (seconds to remake): may run beside the others
 def test_same_seed_same_trajectory_and_resume(static_seq, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     run_slam(static_seq, a, frames=list(range(12)))
