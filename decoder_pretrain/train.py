@@ -352,6 +352,11 @@ def _validation_iou(model: LevelModel, val: CropBatch) -> float:
     return iou(logit > 0, val.labels.reshape(-1) > 0.5)
 
 
+def _shown(metric: float) -> str:
+    """A progress-bar figure: "-" until it is first measured (every ``eval_every`` steps), not "nan"."""
+    return "-" if math.isnan(metric) else f"{metric:.3f}"
+
+
 def _checkpoint_payload(level: str, it: int, config: TrainConfig, encoder, decoder, optimizer, history) -> dict[str, Any]:  # noqa: ANN001
     return {
         "format": CHECKPOINT_FORMAT,
@@ -420,7 +425,7 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
         done = step + 1
         if done % 50 == 0 or done == fit.steps:
             fit_iou = phase.slot_iou()
-        bar.set_postfix(loss=f"{out['bce']:.4f}", fit_iou=f"{fit_iou:.3f}")
+        bar.set_postfix(loss=f"{out['bce']:.4f}", fit_iou=_shown(fit_iou))
         stopping = stop_after is not None and done >= stop_after
         if done % config.checkpoint_every == 0 or done == fit.steps or stopping:
             _save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "level": level, "iteration": done, "config": _level_key(config, level),
@@ -559,7 +564,7 @@ def train_level(
             encoder.train()
             entry["val_iou"] = val_iou
         history.append(entry)
-        bar.set_postfix(loss=f"{entry['loss']:.4f}", iou=f"{val_iou:.3f}")
+        bar.set_postfix(loss=f"{entry['loss']:.4f}", iou=_shown(val_iou))
         stopping = stop_after is not None and done >= stop_after
         if done % config.checkpoint_every == 0 or done == settings.iterations or stopping:
             _save_checkpoint(ckpt, _checkpoint_payload(level, done, config, encoder, decoder, optimizer, history))

@@ -4,6 +4,7 @@ zero-residual regulariser, strict loading of the written weights, and the CLI.""
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -124,6 +125,23 @@ def test_resume_equals_uninterrupted_and_runs_are_deterministic(pools, tmp_path,
     other = _train("middle", tiny_config(6, seed=1, fit_steps=6), pools, tmp_path / "c")
     so = _state(other.weights, "middle")
     assert not all(torch.equal(sa[k], so[k]) for k in sa)
+
+
+def test_progress_shows_a_dash_until_a_figure_is_measured(pools, tmp_path, capsys):
+    """The held-out IoU (every ``eval_every`` steps) and the fitted slots' IoU read "-" on the bar
+    until first measured, never "nan"."""
+    from nicepipe import progress
+
+    quiet = progress._QUIET
+    progress.set_quiet(False)
+    try:
+        _train("middle", replace(tiny_config(4, fit_steps=4), eval_every=2), pools, tmp_path)
+    finally:
+        progress.set_quiet(quiet)
+    err = capsys.readouterr().err
+    assert "nan" not in err
+    assert "iou=-" in err and re.search(r" iou=0\.\d{3}", err)
+    assert "fit_iou=-" in err and re.search(r"fit_iou=0\.\d{3}", err)
 
 
 def test_grid_fitting_phase_learns(pools, tmp_path):
