@@ -353,7 +353,7 @@ def _validation_iou(model: LevelModel, val: CropBatch) -> float:
 
 
 def _shown(metric: float) -> str:
-    """A progress-bar figure: "-" until it is first measured (every ``eval_every`` steps), not "nan"."""
+    """A progress-bar figure: "-" until it is first measured (IoUs are measured every few steps), not "nan"."""
     return "-" if math.isnan(metric) else f"{metric:.3f}"
 
 
