@@ -84,6 +84,12 @@ class RoomSamples:
     normals: np.ndarray  # (S, 3) float64
 
 
+def seeded(seed: int, *keys: int) -> int:
+    """A 63-bit seed for one use (``keys`` name it) of run seed ``seed``: every random stream of
+    pretraining is drawn from one of these, so a run is reproducible and its parts independent."""
+    return int(np.random.SeedSequence([seed, *keys]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1))
+
+
 def training_room_seeds(seed: int, count: int) -> list[int]:
     """The room seeds of the training pool of run seed ``seed``."""
     if not 0 <= seed < 100_000:
@@ -209,3 +215,37 @@ def crop_labelled_points(
     occ = samples.room.occupancy(pts)
     shift = rng.uniform(-config.max_translation, config.max_translation, size=3)
     return origin + shift, pts + shift, occ
+
+
+@dataclass
+class LabelledPoints:
+    points: Tensor  # (N, 3) float32 world
+    occupied: Tensor  # (N,) bool
+    near: Tensor  # (N,) bool, within near_radius of a surface
+
+    def to(self, device: torch.device) -> "LabelledPoints":
+        return LabelledPoints(self.points.to(device), self.occupied.to(device), self.near.to(device))
+
+
+def labelled_points(room: Room, n: int, radius: float, rng: np.random.Generator) -> LabelledPoints:
+    """``n`` points, the first half uniform in the room bounds, the rest within ``radius`` of its
+    surface and inside the bounds (the scene bound of a run: nothing outside it is ever queried,
+    and the outer faces of walls and floor lie on it)."""
+    n_uni = n // 2
+    lo, hi = room.bounds
+    uniform = rng.uniform(lo, hi, size=(n_uni, 3))
+    near_parts, have = [], 0
+    while have < n - n_uni:
+        want = int(1.5 * (n - n_uni - have)) + 16
+        surf, _ = room.sample_surface(want, rng)
+        direction = rng.normal(size=surf.shape)
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        cand = surf + direction * rng.uniform(0.0, radius, size=(len(surf), 1))
+        cand = cand[np.all((cand >= lo) & (cand <= hi), axis=1)]
+        near_parts.append(cand)
+        have += len(cand)
+    near = np.concatenate(near_parts)[: n - n_uni]
+    pts = np.concatenate([uniform, near])
+    occ = room.occupancy(pts)
+    is_near = np.arange(n) >= n_uni
+    return LabelledPoints(torch.from_numpy(pts.astype(np.float32)), torch.from_numpy(occ), torch.from_numpy(is_near))

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from nicepipe.decoder_pretrain.data import held_out_room_seeds
+from nicepipe.decoder_pretrain.data import LabelledPoints, held_out_room_seeds, labelled_points
 from nicepipe.decoder_pretrain.train import occupancy_bce
 from nicepipe.datasets.synthetic_scene import Room, generate_room
 from nicepipe.errors import NicepipeError
@@ -98,40 +98,6 @@ class EvalProtocol:
 
 FAST_PROTOCOL = EvalProtocol(rooms=1, test_points=20_000, fit_pool=40_000, batch=5_000, short_iters=20, standard_iters=60)
 """A tiny budget for tests (``--fast``): the same protocol, far fewer iterations and points."""
-
-
-@dataclass
-class LabelledPoints:
-    points: Tensor  # (N, 3) float32 world
-    occupied: Tensor  # (N,) bool
-    near: Tensor  # (N,) bool, within near_radius of a surface
-
-    def to(self, device: torch.device) -> "LabelledPoints":
-        return LabelledPoints(self.points.to(device), self.occupied.to(device), self.near.to(device))
-
-
-def labelled_points(room: Room, n: int, radius: float, rng: np.random.Generator) -> LabelledPoints:
-    """``n`` points, the first half uniform in the room bounds, the rest within ``radius`` of its
-    surface and inside the bounds (the scene bound of a run: nothing outside it is ever queried,
-    and the outer faces of walls and floor lie on it)."""
-    n_uni = n // 2
-    lo, hi = room.bounds
-    uniform = rng.uniform(lo, hi, size=(n_uni, 3))
-    near_parts, have = [], 0
-    while have < n - n_uni:
-        want = int(1.5 * (n - n_uni - have)) + 16
-        surf, _ = room.sample_surface(want, rng)
-        direction = rng.normal(size=surf.shape)
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        cand = surf + direction * rng.uniform(0.0, radius, size=(len(surf), 1))
-        cand = cand[np.all((cand >= lo) & (cand <= hi), axis=1)]
-        near_parts.append(cand)
-        have += len(cand)
-    near = np.concatenate(near_parts)[: n - n_uni]
-    pts = np.concatenate([uniform, near])
-    occ = room.occupancy(pts)
-    is_near = np.arange(n) >= n_uni
-    return LabelledPoints(torch.from_numpy(pts.astype(np.float32)), torch.from_numpy(occ), torch.from_numpy(is_near))
 
 
 def _iou(pred: Tensor, truth: Tensor) -> tuple[int, int]:

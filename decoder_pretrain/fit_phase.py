@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from nicepipe.decoder_pretrain.data import DataConfig, RoomPool, crop_labelled_points
+from nicepipe.decoder_pretrain.data import DataConfig, RoomPool, crop_labelled_points, seeded
 from nicepipe.decoder_pretrain.record import KEY_OPTIONAL
 from nicepipe.pipeline.decoders import OccupancyDecoder
 from nicepipe.pipeline.grids import FeatureGrid
@@ -110,7 +110,7 @@ class Slot:
 
 
 def _generator(seed: int, *keys: int) -> torch.Generator:
-    return torch.Generator().manual_seed(int(np.random.SeedSequence([seed, *keys]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1)))
+    return torch.Generator().manual_seed(seeded(seed, *keys))
 
 
 class FitPhase:

@@ -19,6 +19,8 @@ from nicepipe.atomic import write_text_atomic
 from nicepipe.errors import NicepipeError
 
 RECORD_NAME = "pretrain.json"
+PROVENANCE = ("command", "code_version", "torch", "torch_threads", "device", "machine")
+"""Top-level record keys that say how a run was made."""
 
 KEY_OPTIONAL: dict[str, Any] = {"key": "optional"}
 """Field metadata for a settings field added after weights were shipped: :func:`settings_key`
@@ -108,8 +110,16 @@ def read_record(out_dir: Path) -> dict[str, Any]:
 
 
 def update_record(out_dir: Path, level: str, entry: dict[str, Any], common: dict[str, Any]) -> Path:
-    """Merge ``entry`` as ``levels[level]`` and ``common`` at the top into ``<out_dir>/pretrain.json``."""
+    """Merge ``entry`` as ``levels[level]`` and ``common`` at the top into ``<out_dir>/pretrain.json``.
+
+    The top-level provenance (command, code version, machine, ...) then describes the latest run;
+    a level entry written before levels carried their own keeps the old top-level values, so that
+    ``--level coarse`` after ``--level all`` does not claim the other levels for its command."""
     record = read_record(out_dir)
+    for other in record.get("levels", {}).values():
+        for key in PROVENANCE:
+            if key in record and key not in other:
+                other[key] = record[key]
     record.update(common)
     levels = record.setdefault("levels", {})
     levels[level] = entry

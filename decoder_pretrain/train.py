@@ -41,11 +41,13 @@ from nicepipe.decoder_pretrain.data import (
     RoomPool,
     held_out_room_seeds,
     sample_batch,
+    seeded,
     training_room_seeds,
 )
 from nicepipe.decoder_pretrain.encoder import EncoderConfig, PointCloudEncoder, grid_table
 from nicepipe.decoder_pretrain.fit_phase import FitPhase, FitPhaseSettings
-from nicepipe.decoder_pretrain.record import code_version, command_line, settings_key, update_record
+from nicepipe.decoder_pretrain.record import KEY_OPTIONAL, PROVENANCE, code_version, command_line, settings_key, update_record
+from nicepipe.decoder_pretrain.speed_phase import SpeedPhase, SpeedPhaseSettings
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import (
     OCCUPANCY_LEVELS,
@@ -95,6 +97,9 @@ class LevelSettings:
     """Random points per crop for the zero-residual regulariser."""
     fit: FitPhaseSettings | None = None
     """The grid-fitting phase after the encoder phase (:mod:`~nicepipe.decoder_pretrain.fit_phase`); None: none."""
+    speed: SpeedPhaseSettings | None = field(default=None, metadata=KEY_OPTIONAL)
+    """Coarse level: the fitting-speed phase after the grid-fitting phase
+    (:mod:`~nicepipe.decoder_pretrain.speed_phase`); None: none."""
 
     @property
     def extent(self) -> tuple[float, float, float]:
@@ -153,7 +158,22 @@ def mixed_fine_levels() -> dict[str, LevelSettings]:
     return {**levels, "fine": replace(fine, fit=replace(fine.fit, region_points_cycle=(50_000, 200_000)))}
 
 
-RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels}
+COARSE_SPEED_UPDATES = 100
+"""Fitting-speed updates of ``--recipe fast-coarse`` (:mod:`~nicepipe.decoder_pretrain.speed_phase`)."""
+
+
+def fast_coarse_levels() -> dict[str, LevelSettings]:
+    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the fitting-speed phase after
+    the coarse level's grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
+    enough). Measured on an AMD EPYC (AVX2), 2 threads: 100 updates, 12.6 min, lift the coarse
+    200-step IoU of ``decoders eval``'s rooms from 0.8779 (the same run without it) to 0.9016, still
+    below the random baseline's 0.9050; it would put ``pretrain --level all`` at about 60 min
+    there, so it is not the default (README, "Status of the decoder prior")."""
+    levels = held_out_levels()
+    return {**levels, "coarse": replace(levels["coarse"], speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
+
+
+RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels, "fast-coarse": fast_coarse_levels}
 """``nicepipe pretrain --recipe``: named level settings (the first is the default)."""
 
 
@@ -179,7 +199,9 @@ class TrainConfig:
         def cut(v: LevelSettings) -> LevelSettings:
             fit = replace(v.fit, steps=iterations, grid_life=min(v.fit.grid_life, max(2, iterations)),
                           mid_warmup=min(v.fit.mid_warmup, max(1, iterations // 2))) if v.fit is not None else None
-            return replace(v, iterations=iterations, fit=fit)
+            speed = replace(v.speed, iterations=min(v.speed.iterations, iterations), fit_steps=min(v.speed.fit_steps, iterations),
+                            fit_points=min(v.speed.fit_points, 20_000), test_points=min(v.speed.test_points, 10_000)) if v.speed is not None else None
+            return replace(v, iterations=iterations, fit=fit, speed=speed)
 
         return replace(self, levels={k: cut(v) for k, v in self.levels.items()})
 
@@ -218,10 +240,6 @@ def interpolate_crops(geometry: FeatureGrid, grids: Tensor, local_points: Tensor
     return F.embedding_bag(rows, grid_table(grids), per_sample_weights=w, mode="sum")
 
 
-def _seeded(seed: int, *keys: int) -> int:
-    return int(np.random.SeedSequence([seed, *keys]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1))
-
-
 def build_models(level: str, config: TrainConfig) -> tuple[PointCloudEncoder, OccupancyDecoder]:
     """Encoder + decoder of ``level``, initialised from the run seed only.
 
@@ -231,7 +249,7 @@ def build_models(level: str, config: TrainConfig) -> tuple[PointCloudEncoder, Oc
     surface 0.9574 / 0.9705 / 0.9046 vs 0.9537 / 0.9707 / 0.9032) but maps worse, e.g. the frame-loss test
     room (Co-Fusion layout, seed 3, run seeds 0 / 1 / 2): 4.84 / 0.90 / 1.63 cm instead of
     1.49 / 0.85 / 0.93 (README, "Status of the decoder prior")."""
-    key = _seeded(config.seed, LEVEL_INDEX[level], 1)
+    key = seeded(config.seed, LEVEL_INDEX[level], 1)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(key)
         encoder = PointCloudEncoder(config.encoder)
@@ -438,6 +456,43 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
     return {"fit_bce": float(np.mean(tail)) if tail else float("nan"), "fit_slot_iou": phase.slot_iou()}
 
 
+def _speed_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder: OccupancyDecoder, pool: RoomPool,
+                 checkpoint_dir: Path, resume: bool, device: torch.device | str, stop_after: int | None) -> dict[str, float] | None:
+    """Run (or resume) the fitting-speed phase of the coarse ``decoder`` in place; returns metrics,
+    or None when stopped early (``stop_after`` updates) with a checkpoint."""
+    from nicepipe.progress import progress
+
+    speed = settings.speed
+    if level != "coarse":
+        raise NicepipeError(f"the fitting-speed phase is for the coarse level, not {level!r}")
+    phase = SpeedPhase(decoder, speed, pool, config.seed, LEVEL_INDEX[level], device)
+    path = Path(checkpoint_dir) / f"{level}.speed.ckpt"
+    history: list[dict[str, float]] = []
+    if resume and path.is_file():
+        payload = _load_checkpoint(path, level, config)
+        phase.load_state_dict(payload["phase"])
+        history = list(payload["history"])
+    bar = progress(range(phase.done, speed.iterations), total=speed.iterations - phase.done,
+                   desc=f"pretrain {level} (fitting speed)", unit="update")
+    for _ in bar:
+        out = phase.update()
+        history.append(out)
+        recent = [h["centre_iou"] for h in history[-10:]]
+        bar.set_postfix(iou=f"{out['centre_iou']:.3f}", iou_last10=f"{np.mean(recent):.3f}", spread=f"{out['pair_spread']:.3f}")
+        done = phase.done
+        stopping = stop_after is not None and done >= stop_after
+        # an update takes seconds and its state is a few small tensors: checkpoint after every one
+        _save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "level": level, "iteration": done, "config": _level_key(config, level),
+                                    "phase": phase.state_dict(), "history": history})
+        if stopping:
+            bar.close()
+            return None
+    bar.close()
+    first, last = history[: max(1, len(history) // 10)], history[-max(1, len(history) // 10):]
+    return {"speed_centre_iou_first": float(np.mean([h["centre_iou"] for h in first])),
+            "speed_centre_iou_last": float(np.mean([h["centre_iou"] for h in last]))}
+
+
 def checkpoint_path(checkpoint_dir: Path, level: str) -> Path:
     return Path(checkpoint_dir) / f"{level}.ckpt"
 
@@ -545,7 +600,7 @@ def train_level(
         loss = occupancy_bce(logit, batch.labels.reshape(-1))
         entry: dict[str, float] = {"step": it + 1, "bce": float(loss.detach())}
         if level == "fine" and not exact and settings.reg_weight > 0:
-            gen = torch.Generator().manual_seed(_seeded(config.seed, LEVEL_INDEX[level], 2, it))
+            gen = torch.Generator().manual_seed(seeded(config.seed, LEVEL_INDEX[level], 2, it))
             residual = model.zero_residual(batch, mid_grids, gen)
             reg = residual.mean() + residual.pow(2).mean()
             loss = loss + settings.reg_weight * reg
@@ -581,13 +636,20 @@ def train_level(
         if fitted is None:
             return None
         metrics.update(fitted)
+    if settings.speed is not None and settings.speed.iterations > 0:
+        fit_steps = settings.fit.steps if settings.fit is not None else 0
+        speed_stop = None if stop_after is None else stop_after - settings.iterations - fit_steps
+        faster = _speed_phase(level, config, settings, decoder, pool, checkpoint_dir, resume, device, speed_stop)
+        if faster is None:
+            return None
+        metrics.update(faster)
     seconds = time.perf_counter() - t0
     result = LevelResult(level, settings.iterations, metrics["loss"], float(val_iou), seconds, history)
     decoder.eval()
     if level == "fine":
         with torch.no_grad():
             _, mid_grids = model.logits(validation)
-            gen = torch.Generator().manual_seed(_seeded(config.seed, LEVEL_INDEX[level], 3))
+            gen = torch.Generator().manual_seed(seeded(config.seed, LEVEL_INDEX[level], 3))
             metrics["zero_residual_max"] = float(model.zero_residual(validation, mid_grids, gen).max())
     metadata = {
         "level": level,
@@ -595,6 +657,7 @@ def train_level(
         "config_key": _key_digest(config, level),
         "iterations": settings.iterations,
         "fit_steps": settings.fit.steps if settings.fit is not None else 0,
+        "speed_updates": settings.speed.iterations if settings.speed is not None else 0,
         "settings": asdict(settings),
         "metrics": metrics,
         "code_version": code_version(),
@@ -602,7 +665,8 @@ def train_level(
     result.metrics = metrics
     result.weights = save_decoder(Path(out_dir) / f"{level}.pt", decoder, metadata)
     common = dict(record_common or {})
-    update_record(Path(out_dir), level, {**metadata, "train_seconds_this_session": round(seconds, 1)}, common)
+    provenance = {k: common[k] for k in PROVENANCE if k in common}
+    update_record(Path(out_dir), level, {**metadata, **provenance, "train_seconds_this_session": round(seconds, 1)}, common)
     return result
 
 

@@ -268,9 +268,10 @@ def occupancy_from_logit(logit: Tensor) -> Tensor:
 def save_decoder(path: Path | str, decoder: OccupancyDecoder, metadata: dict[str, Any] | None = None) -> Path:
     """Write ``decoder`` with its level, architecture and JSON-able ``metadata`` (atomically)."""
     path = Path(path)
-    metadata = dict(metadata or {})
     try:
-        json.dumps(metadata)
+        # through JSON and back: plain types only, so that the strict (weights-only) loader reads it
+        # (``torch.__version__`` is a str subclass that json writes but torch's weights-only unpickler refuses)
+        metadata = json.loads(json.dumps(dict(metadata or {})))
     except (TypeError, ValueError) as exc:
         raise NicepipeError(f"decoder metadata for {path} is not JSON-serialisable: {exc}") from None
     payload = {

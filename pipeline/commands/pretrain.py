@@ -32,10 +32,12 @@ def default_out_dir(workspace: Path) -> Path:
 @click.option("--resume", is_flag=True, help="Continue from the last checkpoint of each level.")
 @click.option("--rooms", type=int, default=None, help="Procedural rooms in the training pool (default 32).")
 @click.option("--threads", type=int, default=None, help="torch CPU threads (default: min(2, CPU count)).")
-@click.option("--recipe", type=click.Choice(["held-out", "sparse", "mixed-fine"]), default="held-out", show_default=True,
+@click.option("--recipe", type=click.Choice(["held-out", "sparse", "mixed-fine", "fast-coarse"]), default="held-out", show_default=True,
               help="Level settings: held-out points for the decoder (the shipped weights); the sparse crops "
-                   "of the weights shipped until session 7 (a worse prior by `decoders eval`); or held-out with fine "
-                   "crops of 50k and 200k points in turn (meets the fine eval targets, maps worse with moving objects; README).")
+                   "of the weights shipped until session 7 (a worse prior by `decoders eval`); held-out with fine "
+                   "crops of 50k and 200k points in turn (meets the fine eval targets, maps worse with moving objects); "
+                   "or held-out with a fitting-speed phase (evolution strategies) for the coarse level (a faster "
+                   "coarse prior, 13 more minutes; README).")
 @click.pass_obj
 def pretrain(obj, level, iters, out, seed, resume, rooms, threads, recipe) -> None:  # noqa: ANN001
     """Pretrain the coarse, mid and fine occupancy decoders (ConvONet on procedural rooms)."""
@@ -60,6 +62,9 @@ def pretrain(obj, level, iters, out, seed, resume, rooms, threads, recipe) -> No
     levels = ["coarse", "middle", "fine"] if level == "all" else [level]
     results = run_pretrain(levels, config, out_dir, ckpt_dir, resume=resume, device=obj.device)
     for name, r in results.items():
-        fit = f"  grid-fitting IoU {r.metrics['fit_slot_iou']:.4f}" if "fit_slot_iou" in r.metrics else ""
+        m = r.metrics
+        fit = f"  grid-fitting IoU {m['fit_slot_iou']:.4f}" if "fit_slot_iou" in m else ""
+        if "speed_centre_iou_last" in m:
+            fit += f"  fitting-speed IoU {m['speed_centre_iou_first']:.4f} -> {m['speed_centre_iou_last']:.4f}"
         click.echo(f"{name:7s} {r.iterations} steps  loss {r.loss:.4f}  held-out IoU {r.val_iou:.4f}{fit}  "
                    f"{r.seconds:.0f} s  -> {r.weights}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
 import torch
 
 from nicepipe.decoder_pretrain.encoder import (
@@ -14,15 +13,6 @@ from nicepipe.decoder_pretrain.encoder import (
     nearest_vertex_cells,
 )
 from nicepipe.pipeline.grids import FeatureGrid
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: the shared 2-core machine runs other work; two threads then oversubscribe."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _encoder(seed: int = 0) -> PointCloudEncoder:

@@ -25,15 +25,6 @@ from nicepipe.pipeline.decoders import default_weights_dir, load_pretrained, sav
 TINY = EvalProtocol(rooms=1, test_points=4000, fit_pool=8000, batch=2000, short_iters=5, standard_iters=15)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: the shared 2-core machine runs other work; two threads then oversubscribe."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _save(decoders, folder: Path) -> Path:
     for level, dec in decoders.items():
         save_decoder(folder / f"{level}.pt", dec, {"test": True})

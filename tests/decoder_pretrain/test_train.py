@@ -32,15 +32,6 @@ from nicepipe.pipeline.decoders import OccupancyDecoder, default_weights_dir, lo
 from nicepipe.pipeline.grids import FeatureGrid
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: the shared 2-core machine runs other work; two threads then oversubscribe."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny_config(iterations: int = 4, seed: int = 0, fit_steps: int = 0) -> TrainConfig:
     """Real level geometry (metric voxel sizes), tiny crops and point counts; ``fit_steps`` > 0
     adds a tiny grid-fitting phase to every level."""
@@ -251,8 +242,42 @@ def test_cli_pretrain_all_tiny(nicepipe, tmp_path):
     assert all(record["levels"][lvl]["iterations"] == 2 for lvl in ("coarse", "middle", "fine"))
     assert "code_version" in record
     assert record["machine"]["torch_threads"] == 1 and record["machine"]["cpu_capability"]  # where it ran (figures are per CPU)
+    assert all(record["levels"][lvl]["command"] == record["command"] for lvl in record["levels"])
+    assert "fitting-speed" not in r.stdout  # the default recipe has no coarse speed phase
     bad = nicepipe("pretrain", "--level", "fine", "--iters", "2", "--rooms", "1", "--out", tmp_path / "empty", "--seed", "7")
     assert bad.exit_code == 1 and "--level middle" in bad.stderr
+
+
+def test_cli_pretrain_fast_coarse_tiny(nicepipe, tmp_path):
+    out = tmp_path / "weights"
+    r = nicepipe("pretrain", "--level", "coarse", "--iters", "2", "--rooms", "1", "--out", out, "--threads", "1", "--recipe", "fast-coarse")
+    assert r.exit_code == 0, r
+    assert "fitting-speed IoU" in r.stdout
+    entry = json.loads((out / "pretrain.json").read_text())["levels"]["coarse"]
+    assert entry["speed_updates"] == 2 and "speed_centre_iou_last" in entry["metrics"]
+    load_decoder(out / "coarse.pt", "coarse")
+
+
+def test_a_later_level_run_leaves_the_other_levels_their_provenance(tmp_path):
+    """``--level coarse`` after ``--level all``: the record's top level describes the new run, and
+    the levels it did not train keep the command and machine they were made with."""
+    from nicepipe.decoder_pretrain.record import update_record
+
+    old = {"command": "nicepipe pretrain --level all", "machine": {"cpu": "A"}, "seed": 0}
+    for level in ("coarse", "middle", "fine"):
+        update_record(tmp_path, level, {"iterations": 1}, old)
+    # records written before level entries carried provenance: strip it from the entries
+    record = json.loads((tmp_path / "pretrain.json").read_text())
+    for entry in record["levels"].values():
+        entry.pop("command", None), entry.pop("machine", None)
+    (tmp_path / "pretrain.json").write_text(json.dumps(record))
+    new = {"command": "nicepipe pretrain --level coarse", "machine": {"cpu": "B"}, "seed": 0}
+    update_record(tmp_path, "coarse", {"iterations": 2, "command": new["command"], "machine": new["machine"]}, new)
+    record = json.loads((tmp_path / "pretrain.json").read_text())
+    assert record["command"] == new["command"] and record["machine"] == {"cpu": "B"}
+    assert record["levels"]["coarse"]["command"] == new["command"]
+    assert record["levels"]["middle"]["command"] == record["levels"]["fine"]["command"] == old["command"]
+    assert record["levels"]["middle"]["machine"] == {"cpu": "A"}
 
 
 def test_exact_residual_is_zero_for_a_zero_fine_feature_and_still_learns(pools, tmp_path):

@@ -6,6 +6,7 @@ import json
 import math
 
 import pytest
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -135,6 +136,11 @@ def test_save_load_round_trip(tmp_path):
     pts, feats = torch.rand(40, 3), torch.randn(40, 64)
     assert torch.equal(loaded(pts, feats), dec(pts, feats))
     assert read_decoder_metadata(path) == {"seed": 8, "iou": 0.97}
+    # str and float subclasses (torch's version string, numpy floats) are stored as plain values,
+    # which the weights-only loader accepts (a TorchVersion made a written file unreadable)
+    odd = save_decoder(tmp_path / "odd.pt", dec, {"torch": torch.__version__, "loss": np.float64(0.5)})
+    assert read_decoder_metadata(odd) == {"torch": str(torch.__version__), "loss": 0.5}
+    assert torch.equal(load_decoder(odd, "fine")(pts, feats), dec(pts, feats))
 
 
 def test_weight_file_errors_name_the_file(tmp_path):
