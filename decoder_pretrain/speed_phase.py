@@ -20,6 +20,11 @@ each pair, normalised, weight their direction; Adam steps the weights by ``step`
 tensor's RMS along the result. The Gaussian smoothing (``sigma``) is what makes the chaotic
 objective optimisable: the expectation over perturbations is smooth even where the fit is not.
 
+Measured (README, "Status of the decoder prior", session 14): 100 updates lift the coarse
+decoder's 200-step IoU on ``decoders eval``'s held-out rooms from 0.878 to 0.902, the first method
+here that lifts it at all, but not past a random decoder's 0.905; more updates wander between
+0.89 and 0.90. So it is ``pretrain --recipe fast-coarse``, not the default.
+
 The rooms are the training pool's, one per update in a seeded order; the held-out rooms of
 ``decoders eval`` are never seen. The population's decoders run as one batched call of the
 run-time decoder class (``torch.func.functional_call`` under ``vmap``), the grids as one stacked

@@ -133,7 +133,8 @@ def held_out_levels() -> dict[str, LevelSettings]:
     1.30 / 1.30 / 0.96 with the sparse ones); with it the two are level over rooms 0-7 (mean ATE
     0.76 cm static for both, README). The coarse level is the sparse one: neither denser crops
     nor held-out points nor a start from random weights nor meta-training through unrolled grid
-    steps made it a better 200-step prior than a random decoder (measured). Fine crops with the
+    steps made it a better 200-step prior than a random decoder (measured); evolution strategies on
+    that figure (:func:`fast_coarse_levels`) bring it to about the random decoder's. Fine crops with the
     protocol's point density (50k or 25k fitted points) meet the fine ``decoders eval`` targets
     but map worse in SLAM (session 8, README), so the fine crops stay at 200k."""
     levels = sparse_levels()
@@ -165,10 +166,11 @@ COARSE_SPEED_UPDATES = 100
 def fast_coarse_levels() -> dict[str, LevelSettings]:
     """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the fitting-speed phase after
     the coarse level's grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
-    enough). Measured on an AMD EPYC (AVX2), 2 threads: 100 updates, 12.6 min, lift the coarse
-    200-step IoU of ``decoders eval``'s rooms from 0.8779 (the same run without it) to 0.9016, still
-    below the random baseline's 0.9050; it would put ``pretrain --level all`` at about 60 min
-    there, so it is not the default (README, "Status of the decoder prior")."""
+    enough). Measured on an AMD EPYC (AVX2), 2 threads: 100 updates (12.3 min; the coarse level
+    13.9 min instead of 1.7) lift the coarse 200-step IoU on ``decoders eval``'s rooms from 0.8779
+    (the same run without them) to 0.9016, still below the random baseline's 0.9050, and would put
+    ``pretrain --level all`` at 59 min there (the issue allows 60), so it is not the default
+    (README, "Status of the decoder prior")."""
     levels = held_out_levels()
     return {**levels, "coarse": replace(levels["coarse"], speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
 
