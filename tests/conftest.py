@@ -73,3 +73,13 @@ def nicepipe(workspace: Path):
         return CliResult(runner.invoke(cli, prefix + [str(a) for a in args], catch_exceptions=True))
 
     return run
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread for the test (the pretraining and ``decoders eval`` tests ask for it): the
+    shared 2-core machine runs other work, and two threads then oversubscribe."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from nicepipe.decoder_pretrain.encoder import (
@@ -13,6 +14,8 @@ from nicepipe.decoder_pretrain.encoder import (
     nearest_vertex_cells,
 )
 from nicepipe.pipeline.grids import FeatureGrid
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _encoder(seed: int = 0) -> PointCloudEncoder:

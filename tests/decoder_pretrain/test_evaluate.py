@@ -22,6 +22,8 @@ from nicepipe.decoder_pretrain.evaluate import (
 )
 from nicepipe.pipeline.decoders import default_weights_dir, load_pretrained, save_decoder
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 TINY = EvalProtocol(rooms=1, test_points=4000, fit_pool=8000, batch=2000, short_iters=5, standard_iters=15)
 
 

@@ -14,6 +14,8 @@ from nicepipe.decoder_pretrain.speed_phase import SpeedPhase, SpeedPhaseSettings
 from nicepipe.decoder_pretrain.train import TrainConfig, held_out_levels, occupancy_bce
 from nicepipe.pipeline.decoders import OccupancyDecoder
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 TINY = SpeedPhaseSettings(iterations=4, pairs=2, fit_steps=6, batch=500, fit_points=4000, test_points=2000)
 
 

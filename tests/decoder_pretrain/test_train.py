@@ -31,6 +31,8 @@ from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import OccupancyDecoder, default_weights_dir, load_decoder, load_pretrained, read_decoder_metadata
 from nicepipe.pipeline.grids import FeatureGrid
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 
 def tiny_config(iterations: int = 4, seed: int = 0, fit_steps: int = 0) -> TrainConfig:
     """Real level geometry (metric voxel sizes), tiny crops and point counts; ``fit_steps`` > 0
