@@ -120,6 +120,25 @@ def test_resume_equals_uninterrupted_and_runs_are_deterministic(pools, tmp_path,
     assert not all(torch.equal(sa[k], so[k]) for k in sa)
 
 
+@pytest.mark.parametrize("stop", [3, 5])  # at the end of the encoder phase, inside the fitting-speed phase
+def test_coarse_speed_phase_resume_equals_uninterrupted(pools, tmp_path, stop):
+    from nicepipe.decoder_pretrain.speed_phase import SpeedPhaseSettings
+
+    cfg = tiny_config(3)
+    speed = SpeedPhaseSettings(iterations=4, pairs=2, fit_steps=4, batch=256, fit_points=3000, test_points=1000)
+    cfg = replace(cfg, levels={**cfg.levels, "coarse": replace(cfg.levels["coarse"], speed=speed)})
+    full = _train("coarse", cfg, pools, tmp_path / "a")
+    assert full.metrics["speed_centre_iou_last"] > 0
+    assert _train("coarse", cfg, pools, tmp_path / "b", stop_after=stop) is None
+    resumed = _train("coarse", cfg, pools, tmp_path / "b", resume=True)
+    sa, sb = _state(full.weights, "coarse"), _state(resumed.weights, "coarse")
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert full.metrics == resumed.metrics
+    without = _train("coarse", tiny_config(3), pools, tmp_path / "c")  # the phase changes the weights
+    so = _state(without.weights, "coarse")
+    assert not all(torch.equal(sa[k], so[k]) for k in sa)
+
+
 def test_progress_shows_a_dash_until_a_figure_is_measured(pools, tmp_path, capsys):
     """The held-out IoU (every ``eval_every`` steps) and the fitted slots' IoU read "-" on the bar
     until first measured, never "nan"."""
