@@ -37,7 +37,7 @@ def default_out_dir(workspace: Path) -> Path:
                    "of the weights shipped until session 7 (a worse prior by `decoders eval`); held-out with fine "
                    "crops of 50k and 200k points in turn (meets the fine eval targets, maps worse with moving objects); "
                    "or held-out with a fitting-speed phase (evolution strategies) for the coarse level (a faster "
-                   "coarse prior, 13 more minutes; README).")
+                   "coarse prior, about 12 more minutes on a 2-core CPU; README).")
 @click.pass_obj
 def pretrain(obj, level, iters, out, seed, resume, rooms, threads, recipe) -> None:  # noqa: ANN001
     """Pretrain the coarse, mid and fine occupancy decoders (ConvONet on procedural rooms)."""
