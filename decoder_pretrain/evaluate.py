@@ -24,7 +24,9 @@ The fixed protocol (issue 3), seeded and the same for every weights folder:
   (``iou_mapping_rate``, ``iou_near_mapping_rate``): the protocol moves the fine features as fast
   as the mid ones, NICE-SLAM's mapping 20 times slower (``mapping.lr_fine`` 5e-3 beside
   ``lr_middle`` 0.1).
-* Baseline: the same with randomly initialised frozen decoders of the same architecture.
+* Baseline: the same with randomly initialised frozen decoders of the same architecture (one set,
+  draw 0). ``--baseline-draws K`` fits K random sets in all and reports every draw's figures
+  beside the baseline's (``random_draws``); the baseline and the targets stay draw 0's.
 * Zero-residual error: max |f²(p, [φ¹, 0])| over the room's uniform test points with mid
   features taken from the fitted mid grid, from N(0, 0.01²) (its initialisation) and from
   N(0, s²) with s the spread of the fitted grid's features.
@@ -258,50 +260,64 @@ def _reference_fit(fit: _Field, labels: Tensor, grids: SceneGrids, before_fine: 
     gen.set_state(after[2])
 
 
-def random_decoders(seed: int, arch: DecoderArchitecture | None = None) -> dict[str, OccupancyDecoder]:
-    """Randomly initialised frozen decoders (the no-prior baseline), from ``seed``."""
-    gen = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, 0xBA5E]).generate_state(1)[0]))
+def random_decoders(seed: int, arch: DecoderArchitecture | None = None, draw: int = 0) -> dict[str, OccupancyDecoder]:
+    """Randomly initialised frozen decoders (the no-prior baseline), from ``seed``; ``draw`` > 0
+    gives other sets of the same distribution (``baseline_draws``), draw 0 is the protocol's."""
+    keys = [seed, 0xBA5E] + ([draw] if draw else [])
+    gen = torch.Generator().manual_seed(int(np.random.SeedSequence(keys).generate_state(1)[0]))
     out = {lvl: OccupancyDecoder(lvl, arch, gen) for lvl in OCCUPANCY_LEVELS}
     for d in out.values():
         d.requires_grad_(False).eval()
     return out
 
 
+def _level_figures(counts: _Counts, what: str, stage: str) -> dict[str, float]:
+    """One decoder set's figures of one level (``levels[stage]`` without the ``_random`` suffix)."""
+    out = {"iou": counts.iou((what, stage, "standard/uniform")), "iou_near": counts.iou((what, stage, "standard/near")),
+           "iou_short": counts.iou((what, stage, "short/uniform")), "iou_short_near": counts.iou((what, stage, "short/near"))}
+    if stage == "fine":  # the references, both for the fine stage's steps
+        out.update({"iou_mid_alone": counts.iou((what, MID_ALONE, "standard/uniform")),
+                    "iou_near_mid_alone": counts.iou((what, MID_ALONE, "standard/near")),
+                    "iou_mapping_rate": counts.iou((what, MAPPING_RATE, "standard/uniform")),
+                    "iou_near_mapping_rate": counts.iou((what, MAPPING_RATE, "standard/near"))})
+    return out
+
+
 def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProtocol | None = None,
-                      device: torch.device | str = "cpu") -> dict[str, Any]:
+                      device: torch.device | str = "cpu", baseline_draws: int = 1) -> dict[str, Any]:
     """The ``decoders eval`` result: ``{"levels": {"coarse"|"middle"|"fine": {...}}, "zero_residual_max": ...,
-    "protocol": {...}, ...}`` ("fine" is the mid + fine fit)."""
+    "protocol": {...}, ...}`` ("fine" is the mid + fine fit).
+
+    ``baseline_draws`` > 1 also fits that many random decoder sets in all (draw 0 is the
+    protocol's baseline, whose figures stay the ``_random`` ones and the targets') and adds
+    ``random_draws``: every figure of every draw, per level. One random set is one sample of what
+    no prior does; its spread says how large a difference from it means something."""
     from nicepipe.progress import progress
 
+    if baseline_draws < 1:
+        raise NicepipeError(f"decoders eval: baseline draws must be at least 1, got {baseline_draws}")
     p = protocol or EvalProtocol()
     device = torch.device(device)
     pretrained = {k: d.to(device) for k, d in load_pretrained(weights_dir).items()}
-    baseline = {k: d.to(device) for k, d in random_decoders(p.seed, pretrained["middle"].arch).items()}
+    draws = [{k: d.to(device) for k, d in random_decoders(p.seed, pretrained["middle"].arch, draw).items()}
+             for draw in range(baseline_draws)]
     rooms = [generate_room(s) for s in held_out_room_seeds(p.rooms)]
     counts = _Counts()
     zero: list[dict[str, float]] = []
-    bar = progress(total=len(rooms) * 2 * 5 * 2, desc="decoders eval", unit="fit")
+    bar = progress(total=len(rooms) * (1 + baseline_draws) * 5 * 2, desc="decoders eval", unit="fit")
     for i, room in enumerate(rooms):
         points = room_points(room, p, i)
         zero.append(_evaluate_room(room, points, pretrained, "pretrained", p, counts, i, bar, device))
-        _evaluate_room(room, points, baseline, "random", p, counts, i, bar, device)
+        for draw, baseline in enumerate(draws):
+            _evaluate_room(room, points, baseline, _random_key(draw), p, counts, i, bar, device)
     bar.close()
     levels: dict[str, dict[str, float]] = {}
     for stage in ("coarse", "middle", "fine"):
-        entry = {}
-        for what, suffix in (("pretrained", ""), ("random", "_random")):
-            entry["iou" + suffix] = counts.iou((what, stage, "standard/uniform"))
-            entry["iou_near" + suffix] = counts.iou((what, stage, "standard/near"))
-            entry["iou_short" + suffix] = counts.iou((what, stage, "short/uniform"))
-            entry["iou_short_near" + suffix] = counts.iou((what, stage, "short/near"))
-            if stage == "fine":  # the references, both for the fine stage's steps
-                entry["iou_mid_alone" + suffix] = counts.iou((what, MID_ALONE, "standard/uniform"))
-                entry["iou_near_mid_alone" + suffix] = counts.iou((what, MID_ALONE, "standard/near"))
-                entry["iou_mapping_rate" + suffix] = counts.iou((what, MAPPING_RATE, "standard/uniform"))
-                entry["iou_near_mapping_rate" + suffix] = counts.iou((what, MAPPING_RATE, "standard/near"))
+        entry = _level_figures(counts, "pretrained", stage)
+        entry.update({k + "_random": v for k, v in _level_figures(counts, _random_key(0), stage).items()})
         levels[stage] = entry
     folder = Path(weights_dir) if weights_dir is not None else None
-    return {
+    result = {
         "levels": levels,
         "zero_residual_max": max(z["zero_residual_max"] for z in zero),
         "weights": str(folder) if folder is not None else "shipped",
@@ -310,6 +326,16 @@ def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProto
         "targets": check_targets(levels, max(z["zero_residual_max"] for z in zero)),
         "machine": machine(),
     }
+    if baseline_draws > 1:
+        result["random_draws"] = {}
+        for stage in ("coarse", "middle", "fine"):
+            per_draw = [_level_figures(counts, _random_key(d), stage) for d in range(baseline_draws)]
+            result["random_draws"][stage] = {k: [f[k] for f in per_draw] for k in per_draw[0]}
+    return result
+
+
+def _random_key(draw: int) -> str:
+    return "random" if draw == 0 else f"random{draw}"
 
 
 def check_targets(levels: dict[str, dict[str, float]], zero_residual: float) -> dict[str, bool]:
@@ -343,6 +369,12 @@ def format_report(result: dict[str, Any]) -> str:
                  f"iou {f['iou_mapping_rate']:.4f}, near {f['iou_near_mapping_rate']:.4f} (random: "
                  f"{f['iou_mapping_rate_random']:.4f}, {f['iou_near_mapping_rate_random']:.4f})")
     lines.append(f"zero-residual max |f2(p, [phi1, 0])| = {result['zero_residual_max']:.3g}")
+    if "random_draws" in result:
+        n = len(result["random_draws"]["coarse"]["iou"])
+        lines.append(f"random decoders, {n} draws (the first is the baseline above): mean (min - max)")
+        for lvl, figures in result["random_draws"].items():
+            lines.append(f"  {lvl:8s} " + "  ".join(
+                f"{k} {np.mean(figures[k]):.4f} ({min(figures[k]):.4f} - {max(figures[k]):.4f})" for k in ("iou", "iou_near", "iou_short")))
     if "machine" in result:  # figures are bit-reproducible on one CPU type, not across (nicepipe.runtime.machine)
         m = result["machine"]
         lines.append(f"computed on: {m['cpu']} ({m['cpu_capability']}), torch {m['torch']}, {m['torch_threads']} threads")

@@ -1,4 +1,4 @@
-"""``nicepipe decoders eval [--weights DIR] [--json] [--fast]``: how good a prior the decoders are.
+"""``nicepipe decoders eval [--weights DIR] [--json] [--fast] [--baseline-draws K]``: how good a prior the decoders are.
 
 Calls :func:`nicepipe.decoder_pretrain.evaluate.evaluate_decoders` (the fixed protocol is
 documented there) and prints a table, or one JSON object with ``--json``.
@@ -24,13 +24,17 @@ def decoders() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
 @click.option("--fast", is_flag=True, help="A tiny budget (1 room, 20/60 iterations) for smoke tests; not the protocol.")
 @click.option("--threads", type=int, default=None, help="torch CPU threads (default: min(2, CPU count)).")
+@click.option("--baseline-draws", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Random decoder sets to fit (the first is the baseline); more report the baseline's spread, "
+                   "each one costing about as long as the baseline.")
 @click.pass_obj
-def eval_command(obj, weights, as_json, fast, threads) -> None:  # noqa: ANN001
+def eval_command(obj, weights, as_json, fast, threads, baseline_draws) -> None:  # noqa: ANN001
     """Fit fresh grids to held-out rooms with the frozen decoders and with random ones; report IoU."""
     import torch
 
     from nicepipe.decoder_pretrain.evaluate import FAST_PROTOCOL, EvalProtocol, evaluate_decoders, format_report
 
     torch.set_num_threads(threads if threads is not None else max(1, min(2, os.cpu_count() or 1)))
-    result = evaluate_decoders(weights, FAST_PROTOCOL if fast else EvalProtocol(), device=obj.device)
+    result = evaluate_decoders(weights, FAST_PROTOCOL if fast else EvalProtocol(), device=obj.device,
+                               baseline_draws=baseline_draws)
     click.echo(json.dumps(result) if as_json else format_report(result))

@@ -20,6 +20,7 @@ from nicepipe.decoder_pretrain.evaluate import (
     labelled_points,
     random_decoders,
 )
+from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import default_weights_dir, load_pretrained, save_decoder
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -73,6 +74,29 @@ def test_baseline_decoders_as_weights_give_the_baseline_numbers(tmp_path):
     json.dumps(res)
 
 
+def test_baseline_draws_are_other_random_sets_and_leave_the_protocol_figures(tmp_path):
+    """Known answer: draw k of ``baseline_draws`` scores what that random set scores as the
+    "pretrained" decoders; draw 0 is the protocol's baseline, and asking for more draws changes no
+    other figure."""
+    folder = _save(random_decoders(9), tmp_path / "w")
+    one = evaluate_decoders(folder, TINY)
+    three = evaluate_decoders(folder, TINY, baseline_draws=3)
+    assert "random_draws" not in one
+    assert {k: v for k, v in three.items() if k != "random_draws"} == one
+    draws = three["random_draws"]
+    as_weights = evaluate_decoders(_save(random_decoders(TINY.seed, draw=2), tmp_path / "d2"), TINY)
+    for level, entry in one["levels"].items():
+        for key, values in draws[level].items():
+            assert len(values) == 3
+            assert values[0] == entry[key + "_random"]
+            assert values[2] == as_weights["levels"][level][key]
+    assert len(set(draws["middle"]["iou_short"])) == 3 and len(set(draws["coarse"]["iou"])) == 3
+    assert "random decoders, 3 draws" in format_report(three)
+    json.dumps(three)
+    with pytest.raises(NicepipeError, match="baseline draws"):
+        evaluate_decoders(folder, TINY, baseline_draws=0)
+
+
 def test_a_zero_fine_decoder_scores_exactly_the_mid_alone_reference(tmp_path):
     """Known answer for the fine stage's reference: with a residual that is exactly zero the fine
     features get no gradient, so mid + fine is the mid alone with the same batches."""
@@ -123,6 +147,8 @@ def test_cli_eval_json_fast(nicepipe, tmp_path):
     assert {"coarse", "middle", "fine"} == set(res["levels"])
     assert {"iou", "iou_near", "iou_short", "iou_random", "iou_near_random", "iou_short_random"} <= set(res["levels"]["middle"])
     assert res["protocol"]["standard_iters"] == FAST_PROTOCOL.standard_iters
+    zero = nicepipe("decoders", "eval", "--weights", folder, "--fast", "--baseline-draws", "0")
+    assert zero.exit_code != 0 and "--baseline-draws" in zero.stderr and "Traceback" not in zero.stderr
     missing = nicepipe("decoders", "eval", "--weights", tmp_path / "nothing", "--fast")
     assert missing.exit_code == 1 and "missing" in missing.stderr
 
