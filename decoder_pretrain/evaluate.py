@@ -271,6 +271,11 @@ def random_decoders(seed: int, arch: DecoderArchitecture | None = None, draw: in
     return out
 
 
+def _random_key(draw: int) -> str:
+    """Counts key of baseline draw ``draw`` (draw 0 keeps the protocol's own key)."""
+    return "random" if draw == 0 else f"random{draw}"
+
+
 def _level_figures(counts: _Counts, what: str, stage: str) -> dict[str, float]:
     """One decoder set's figures of one level (``levels[stage]`` without the ``_random`` suffix)."""
     out = {"iou": counts.iou((what, stage, "standard/uniform")), "iou_near": counts.iou((what, stage, "standard/near")),
@@ -332,10 +337,6 @@ def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProto
             per_draw = [_level_figures(counts, _random_key(d), stage) for d in range(baseline_draws)]
             result["random_draws"][stage] = {k: [f[k] for f in per_draw] for k in per_draw[0]}
     return result
-
-
-def _random_key(draw: int) -> str:
-    return "random" if draw == 0 else f"random{draw}"
 
 
 def check_targets(levels: dict[str, dict[str, float]], zero_residual: float) -> dict[str, bool]:
