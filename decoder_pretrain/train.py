@@ -377,12 +377,14 @@ def _shown(metric: float) -> str:
     return "-" if math.isnan(metric) else f"{metric:.3f}"
 
 
+def _checkpoint_header(level: str, it: int, config: TrainConfig) -> dict[str, Any]:
+    """What every phase's checkpoint starts with (``_load_checkpoint`` checks it)."""
+    return {"format": CHECKPOINT_FORMAT, "level": level, "iteration": it, "config": _level_key(config, level)}
+
+
 def _checkpoint_payload(level: str, it: int, config: TrainConfig, encoder, decoder, optimizer, history) -> dict[str, Any]:  # noqa: ANN001
     return {
-        "format": CHECKPOINT_FORMAT,
-        "level": level,
-        "iteration": it,
-        "config": _level_key(config, level),
+        **_checkpoint_header(level, it, config),
         "encoder": encoder.state_dict(),
         "decoder": decoder.state_dict(),
         "optimizer": optimizer.state_dict(),
@@ -448,8 +450,7 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
         bar.set_postfix(loss=f"{out['bce']:.4f}", fit_iou=_shown(fit_iou))
         stopping = stop_after is not None and done >= stop_after
         if done % config.checkpoint_every == 0 or done == fit.steps or stopping:
-            _save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "level": level, "iteration": done, "config": _level_key(config, level),
-                                    "phase": phase.state_dict(), "losses": losses})
+            _save_checkpoint(path, {**_checkpoint_header(level, done, config), "phase": phase.state_dict(), "losses": losses})
         if stopping:
             bar.close()
             return None
@@ -484,8 +485,7 @@ def _speed_phase(level: str, config: TrainConfig, settings: LevelSettings, decod
         done = phase.done
         stopping = stop_after is not None and done >= stop_after
         # an update takes seconds and its state is a few small tensors: checkpoint after every one
-        _save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "level": level, "iteration": done, "config": _level_key(config, level),
-                                    "phase": phase.state_dict(), "history": history})
+        _save_checkpoint(path, {**_checkpoint_header(level, done, config), "phase": phase.state_dict(), "history": history})
         if stopping:
             bar.close()
             return None
