@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from nicepipe.atomic import atomic_path
+from nicepipe.decoder_pretrain.balance import BalanceSettings, balance_penalty
 from nicepipe.decoder_pretrain.data import (
     CropBatch,
     CropSpec,
@@ -100,6 +101,9 @@ class LevelSettings:
     speed: SpeedPhaseSettings | None = field(default=None, metadata=KEY_OPTIONAL)
     """Coarse level: the fitting-speed phase after the grid-fitting phase
     (:mod:`~nicepipe.decoder_pretrain.speed_phase`); None: none."""
+    balance: BalanceSettings | None = field(default=None, metadata=KEY_OPTIONAL)
+    """Coarse level: the feature-space balance regulariser, added to the encoder and grid-fitting
+    phases' losses (:mod:`~nicepipe.decoder_pretrain.balance`); None: none."""
 
     @property
     def extent(self) -> tuple[float, float, float]:
@@ -175,7 +179,17 @@ def fast_coarse_levels() -> dict[str, LevelSettings]:
     return {**levels, "coarse": replace(levels["coarse"], speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
 
 
-RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels, "fast-coarse": fast_coarse_levels}
+def balanced_coarse_levels() -> dict[str, LevelSettings]:
+    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the feature-space balance
+    regulariser on the coarse decoder in its encoder and grid-fitting phases (mid and fine
+    identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
+    says why, the README what it measured)."""
+    levels = held_out_levels()
+    return {**levels, "coarse": replace(levels["coarse"], balance=BalanceSettings())}
+
+
+RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels, "fast-coarse": fast_coarse_levels,
+           "balanced-coarse": balanced_coarse_levels}
 """``nicepipe pretrain --recipe``: named level settings (the first is the default)."""
 
 
@@ -425,13 +439,18 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
     project = project_exact_residual if exact else None
     regulariser = None
     if level == "fine" and not exact and settings.reg_weight > 0:
-        def regulariser(slot, points, gen):  # noqa: ANN001, ANN202 - |f2(p, [phi1, 0])| at the batch's points
+        def zero_residual(slot, points, gen):  # noqa: ANN001, ANN202 - |f2(p, [phi1, 0])| at the batch's points
             mid = slot.grids["middle"].interpolate(points).detach()
             half = mid.shape[0] // 2
             sigma = torch.exp(torch.empty(mid.shape[0] - half, 1).uniform_(math.log(0.003), math.log(3.0), generator=gen))
             mid = torch.cat([mid[:half], (torch.randn(mid.shape[0] - half, mid.shape[1], generator=gen) * sigma).to(mid.device)])
             r = decoder(points, torch.cat([mid, torch.zeros_like(mid)], dim=1)).abs()
             return settings.reg_weight * (r.mean() + r.pow(2).mean())
+        regulariser = zero_residual
+    elif settings.balance is not None:
+        def balance(slot, points, gen):  # noqa: ANN001, ANN202 - the decoder alone, on features drawn from the step's generator
+            return balance_penalty(decoder, settings.balance, gen)
+        regulariser = balance
     path = Path(checkpoint_dir) / f"{level}.fit.ckpt"
     start, losses = 0, []
     if resume and path.is_file():
@@ -571,6 +590,8 @@ def train_level(
     model = LevelModel(level, settings, encoder, decoder, middle, device)
     validation = validation.to(device)
     exact = level == "fine" and settings.residual == "exact"
+    if settings.balance is not None and level != "coarse":
+        raise NicepipeError(f"the feature-space balance regulariser is for the coarse decoder (feature only), not {level!r}")
     if level == "fine" and settings.residual not in ("exact", "regularised"):
         raise NicepipeError(f"fine residual must be 'exact' or 'regularised', got {settings.residual!r}")
     if exact:
@@ -607,6 +628,10 @@ def train_level(
             reg = residual.mean() + residual.pow(2).mean()
             loss = loss + settings.reg_weight * reg
             entry["zero_residual_max"] = float(residual.detach().max())
+        if settings.balance is not None:
+            reg = balance_penalty(decoder, settings.balance, torch.Generator().manual_seed(seeded(config.seed, LEVEL_INDEX[level], 4, it)))
+            loss = loss + reg
+            entry["balance"] = float(reg.detach())
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

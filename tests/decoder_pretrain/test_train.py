@@ -279,6 +279,15 @@ def test_cli_pretrain_fast_coarse_tiny(nicepipe, tmp_path):
     load_decoder(out / "coarse.pt", "coarse")
 
 
+def test_cli_pretrain_balanced_coarse_tiny(nicepipe, tmp_path):
+    out = tmp_path / "weights"
+    r = nicepipe("pretrain", "--level", "coarse", "--iters", "2", "--rooms", "1", "--out", out, "--threads", "1", "--recipe", "balanced-coarse")
+    assert r.exit_code == 0, r
+    entry = json.loads((out / "pretrain.json").read_text())["levels"]["coarse"]
+    assert entry["settings"]["balance"]["weight"] > 0 and entry["speed_updates"] == 0
+    assert read_decoder_metadata(out / "coarse.pt")["settings"]["balance"] == entry["settings"]["balance"]
+
+
 def test_a_later_level_run_leaves_the_other_levels_their_provenance(tmp_path):
     """``--level coarse`` after ``--level all``: the record's top level describes the new run, and
     the levels it did not train keep the command and machine they were made with."""
@@ -436,3 +445,25 @@ def test_the_cli_offers_every_recipe():
 
     option = next(p for p in pretrain.params if p.name == "recipe")
     assert list(option.type.choices) == list(RECIPES) and option.default == next(iter(RECIPES))
+
+
+def test_balance_regulariser_moves_the_coarse_decoders_feature_space_toward_its_target(pools, tmp_path):
+    """With the balance term (encoder and grid-fitting phases) the trained coarse decoder's occupied
+    fraction of isotropic features lies nearer the target than the same run's without it; the
+    term is logged, the run is deterministic, and another level refuses it."""
+    from nicepipe.decoder_pretrain.balance import BalanceSettings, occupied_fraction
+
+    target = 0.6
+    base = tiny_config(6, fit_steps=6)
+    balance = BalanceSettings(weight=100.0, target=target, scales=(1.0,), samples=512)
+    cfg = replace(base, levels={**base.levels, "coarse": replace(base.levels["coarse"], balance=balance)})
+    runs = [_train("coarse", c, pools, tmp_path / name) for c, name in ((base, "plain"), (cfg, "a"), (cfg, "b"))]
+    with torch.no_grad():
+        fraction = [float(occupied_fraction(load_decoder(r.weights, "coarse"), 1.0, 8192, torch.Generator().manual_seed(1))) for r in runs]
+    assert abs(fraction[1] - target) < 0.5 * abs(fraction[0] - target), fraction
+    assert all("balance" in h for h in runs[1].history) and not any("balance" in h for h in runs[0].history)
+    sa, sb = _state(runs[1].weights, "coarse"), _state(runs[2].weights, "coarse")
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    wrong = replace(base, levels={**base.levels, "middle": replace(base.levels["middle"], balance=balance)})
+    with pytest.raises(NicepipeError, match="coarse decoder"):
+        _train("middle", wrong, pools, tmp_path / "mid")
