@@ -15,9 +15,10 @@ So this term holds the occupied fraction of isotropic features at a few scales n
 ``weight * sum_s (mean sigma(10 f(s z)) - target)²`` with z ~ N(0, I), fresh draws every step
 from a seeded generator. It involves the decoder only, not the data, and is added to the
 encoder phase's and the grid-fitting phase's losses of the level it is set for. Measured (README,
-session 16): over run seeds 0-2 it lifts the coarse decoder's 200-step IoU by 0.010-0.036 on
-``decoders eval``'s rooms and by 0.012-0.024 on eight other rooms, to about a random decoder's
-average; not past the protocol's baseline draw, and SLAM is not better with it, so it is
+session 16): over run seeds 0-2 it lifts the coarse decoder's 200-step IoU on ``decoders eval``'s
+rooms by 0.013-0.020, to 0.895-0.898 (random decoders average 0.898), and by 0.012-0.024 on eight
+other rooms (experiment script); not past the protocol's baseline draw (0.905), and SLAM is not
+better with it, so it is
 ``pretrain --recipe balanced-coarse``, not the default.
 """
 
