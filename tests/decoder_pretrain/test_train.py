@@ -450,7 +450,7 @@ def test_the_cli_offers_every_recipe():
 def test_balance_regulariser_moves_the_coarse_decoders_feature_space_toward_its_target(pools, tmp_path):
     """With the balance term (encoder and grid-fitting phases) the trained coarse decoder's occupied
     fraction of isotropic features lies nearer the target than the same run's without it; the
-    term is logged, the run is deterministic, and another level refuses it."""
+    term is logged, the run is deterministic and resumes bit for bit, and another level refuses it."""
     from nicepipe.decoder_pretrain.balance import BalanceSettings, occupied_fraction
 
     target = 0.6
@@ -464,6 +464,10 @@ def test_balance_regulariser_moves_the_coarse_decoders_feature_space_toward_its_
     assert all("balance" in h for h in runs[1].history) and not any("balance" in h for h in runs[0].history)
     sa, sb = _state(runs[1].weights, "coarse"), _state(runs[2].weights, "coarse")
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    for stop in (4, 8):  # inside the encoder phase, inside the grid-fitting phase: resuming draws the same features
+        assert _train("coarse", cfg, pools, tmp_path / f"stop{stop}", stop_after=stop) is None
+        resumed = _state(_train("coarse", cfg, pools, tmp_path / f"stop{stop}", resume=True).weights, "coarse")
+        assert all(torch.equal(sa[k], resumed[k]) for k in sa), stop
     wrong = replace(base, levels={**base.levels, "middle": replace(base.levels["middle"], balance=balance)})
     with pytest.raises(NicepipeError, match="coarse decoder"):
         _train("middle", wrong, pools, tmp_path / "mid")
