@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -105,11 +104,6 @@ class LevelSettings:
     balance: BalanceSettings | None = field(default=None, metadata=KEY_OPTIONAL)
     """Coarse level: the feature-space balance regulariser, added to the encoder and grid-fitting
     phases' losses (:mod:`~nicepipe.decoder_pretrain.balance`); None: none."""
-    fine_channels: int | None = field(default=None, metadata=KEY_OPTIONAL)
-    """Fine level, exact residual: the decoder reads only the first k channels of the fine feature
-    (the projection also zeroes the other channels' columns), so a fitted fine grid has only k
-    channels that any gradient reaches; None: all. At k = 4 the 16 cm grid holds as many fitted
-    numbers per volume as the 32 cm mid grid (8x the vertices, 1/8 of the channels)."""
 
     @property
     def extent(self) -> tuple[float, float, float]:
@@ -194,23 +188,8 @@ def balanced_coarse_levels() -> dict[str, LevelSettings]:
     return {**levels, "coarse": replace(levels["coarse"], balance=BalanceSettings())}
 
 
-NARROW_FINE_CHANNELS = 4
-"""Fine channels of ``--recipe narrow-fine``: as many fitted numbers per volume as the mid grid."""
-
-
-def narrow_fine_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe narrow-fine``: :func:`held_out_levels` with a fine decoder that reads
-    :data:`NARROW_FINE_CHANNELS` of the fine feature's 32 channels (coarse and mid identical, so
-    ``--level fine`` continues from a default run's middle level). A 16 cm grid with every channel
-    live has 8x the mid grid's fitted numbers per volume and fits the labelled points it is given
-    at the cost of the points between them (``decoders eval``: the fine stage lowers the mid
-    stage's near-surface IoU); with 4 channels it has as many as the mid grid (README)."""
-    levels = held_out_levels()
-    return {**levels, "fine": replace(levels["fine"], fine_channels=NARROW_FINE_CHANNELS)}
-
-
 RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels, "fast-coarse": fast_coarse_levels,
-           "balanced-coarse": balanced_coarse_levels, "narrow-fine": narrow_fine_levels}
+           "balanced-coarse": balanced_coarse_levels}
 """``nicepipe pretrain --recipe``: named level settings (the first is the default)."""
 
 
@@ -381,12 +360,11 @@ class LevelModel:
 
 
 @torch.no_grad()
-def project_exact_residual(decoder: OccupancyDecoder, fine_channels: int | None = None) -> None:
+def project_exact_residual(decoder: OccupancyDecoder) -> None:
     """Zero every fine-decoder weight through which the point or the mid feature could reach the
     output, and every bias: what is left is a bias-free ReLU network of the fine feature, so a zero
     fine feature gives a residual of exactly 0 whatever the point and mid feature (the property the
-    zero-residual regulariser of the paper asks for, here by construction). ``fine_channels`` k:
-    also zero the columns of fine channels k and above (:attr:`LevelSettings.fine_channels`)."""
+    zero-residual regulariser of the paper asks for, here by construction)."""
     if decoder.level != "fine":
         raise ValueError(f"exact residual projection applies to the fine decoder, not {decoder.level!r}")
     net = decoder.net
@@ -398,8 +376,6 @@ def project_exact_residual(decoder: OccupancyDecoder, fine_channels: int | None 
     net.layers[net.skip + 1].weight[:, :n_embed].zero_()  # the embedding re-injected at the skip
     for layer in net.feature_layers:
         layer.weight[:, :c_mid].zero_()  # the mid feature
-        if fine_channels is not None:
-            layer.weight[:, c_mid + fine_channels:].zero_()  # fine channels the decoder does not read
         layer.bias.zero_()
     net.output.bias.zero_()
 
@@ -460,7 +436,7 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
     phase = FitPhase(level, decoder, fit, voxels, settings.extent, pool, config.data, config.seed, LEVEL_INDEX[level],
                      middle=middle.shipped if middle is not None else None, device=device)
     exact = level == "fine" and settings.residual == "exact"
-    project = partial(project_exact_residual, fine_channels=settings.fine_channels) if exact else None
+    project = project_exact_residual if exact else None
     regulariser = None
     if level == "fine" and not exact and settings.reg_weight > 0:
         def zero_residual(slot, points, gen):  # noqa: ANN001, ANN202 - |f2(p, [phi1, 0])| at the batch's points
@@ -618,11 +594,8 @@ def train_level(
         raise NicepipeError(f"the feature-space balance regulariser is for the coarse decoder (feature only), not {level!r}")
     if level == "fine" and settings.residual not in ("exact", "regularised"):
         raise NicepipeError(f"fine residual must be 'exact' or 'regularised', got {settings.residual!r}")
-    if settings.fine_channels is not None and not (exact and 1 <= settings.fine_channels <= decoder.arch.feature_dim):
-        raise NicepipeError(f"fine_channels={settings.fine_channels} needs the fine level with the exact residual and "
-                            f"1 <= k <= {decoder.arch.feature_dim} (level {level!r}, residual {settings.residual!r})")
     if exact:
-        project_exact_residual(decoder, settings.fine_channels)
+        project_exact_residual(decoder)
     params = list(encoder.parameters()) + list(decoder.parameters())
     optimizer = torch.optim.Adam(params, lr=settings.lr)
     spec = CropSpec(settings.extent, settings.cloud_points, settings.query_points)
@@ -663,7 +636,7 @@ def train_level(
         loss.backward()
         optimizer.step()
         if exact:
-            project_exact_residual(decoder, settings.fine_channels)
+            project_exact_residual(decoder)
         entry["loss"] = float(loss.detach())
         losses.append(entry["loss"])
         done = it + 1

@@ -325,48 +325,6 @@ def test_exact_residual_is_zero_for_a_zero_fine_feature_and_still_learns(pools, 
     assert json.loads((tmp_path / "out" / "pretrain.json").read_text())["levels"]["fine"]["metrics"]["zero_residual_max"] == 0.0
 
 
-def test_fine_channels_leave_the_other_fine_channels_unread_and_the_residual_exact(pools, tmp_path):
-    """``fine_channels`` k: the trained fine decoder's output does not depend on fine channels k and
-    above (their columns stay zero through the encoder and grid-fitting phases), it still learns
-    from the first k, and a zero fine feature still gives exactly 0."""
-    cfg = tiny_config(3, fit_steps=2)
-    cfg = replace(cfg, levels={**cfg.levels, "fine": replace(cfg.levels["fine"], residual="exact", reg_weight=0.0, fine_channels=4)})
-    _train("middle", cfg, pools, tmp_path)
-    res = _train("fine", cfg, pools, tmp_path)
-    fine = load_decoder(res.weights, "fine")
-    assert all(layer.weight[:, 32 + 4:].abs().max() == 0 for layer in fine.net.feature_layers)
-    assert all(layer.weight[:, 32:32 + 4].abs().max() > 0 for layer in fine.net.feature_layers)
-    gen = torch.Generator().manual_seed(5)
-    points, mid, phi2 = torch.randn(500, 3, generator=gen), torch.randn(500, 32, generator=gen), torch.randn(500, 32, generator=gen)
-    other = torch.cat([phi2[:, :4], torch.randn(500, 28, generator=gen) * 10], dim=1)
-    with torch.no_grad():
-        assert torch.equal(fine(points, torch.cat([mid, phi2], 1)), fine(points, torch.cat([mid, other], 1)))
-        assert fine(points, torch.cat([mid, torch.zeros_like(phi2)], 1)).abs().max().item() == 0.0
-        assert fine(points, torch.cat([mid, phi2], 1)).abs().max() > 0
-
-
-@pytest.mark.parametrize("level,residual,k", [("middle", "exact", 4), ("fine", "regularised", 4), ("fine", "exact", 0), ("fine", "exact", 33)])
-def test_fine_channels_are_refused_where_they_mean_nothing(pools, tmp_path, level, residual, k):
-    cfg = tiny_config(1)
-    cfg = replace(cfg, levels={**cfg.levels, level: replace(cfg.levels[level], residual=residual, fine_channels=k)})
-    if level == "fine":
-        _train("middle", cfg, pools, tmp_path)
-    with pytest.raises(NicepipeError, match="fine_channels"):
-        _train(level, cfg, pools, tmp_path)
-    assert not (tmp_path / "out" / f"{level}.pt").exists()
-
-
-def test_the_narrow_fine_recipe_changes_only_the_fine_level_and_the_default_key_is_unchanged():
-    from nicepipe.decoder_pretrain.train import NARROW_FINE_CHANNELS, RECIPES, held_out_levels
-
-    narrow, default = RECIPES["narrow-fine"](), held_out_levels()
-    assert narrow["fine"] == replace(default["fine"], fine_channels=NARROW_FINE_CHANNELS) and NARROW_FINE_CHANNELS == 4
-    assert narrow["coarse"] == default["coarse"] and narrow["middle"] == default["middle"]
-    assert all(v.fine_channels is None for name, make in RECIPES.items() if name != "narrow-fine" for v in make().values())
-    assert "fine_channels" not in json.dumps(settings_key(default["fine"]))
-    assert settings_key(narrow["fine"]) != settings_key(default["fine"])
-
-
 def test_the_shipped_exact_residual_scales_with_the_fine_feature():
     """What README's reading of the fine-rate reference rests on: the shipped fine decoder is a
     bias-free ReLU network of the fine feature alone, so f2(p, [phi1, k phi2]) = k f2(p', [phi1', phi2])
