@@ -2,7 +2,7 @@
 
 ``decoders eval`` scores a decoder by the IoU of a grid fitted to occupancy labels; SLAM fits its
 grids to rendered depth and then tracks against them, and a decoder with the better IoU gave the
-worse SLAM (README, "Status of the decoder prior"). This script measures the map instead. It
+worse SLAM (docs/DECODER_PRIOR_LOG.md, sessions 5-6). This script measures the map instead. It
 runs lockstep SLAM on the synthetic test room (``nicepipe synth`` layout, the end-to-end test's
 160x120 sequence) with every frame's pose replaced by its ground truth after tracking, so the
 map is the one the decoders make from exact poses (bundle adjustment is off, ``mapping.lr_pose=0``,

@@ -1,8 +1,8 @@
 """The feature-space balance regulariser of the coarse decoder.
 
 The coarse decoder reads the interpolated feature alone, and a fresh coarse grid starts near zero
-(N(0, 0.01²)) and is moved by Adam. Measured over 64 random zero-bias coarse decoders (README,
-"Status of the decoder prior", session 16): how fast such a grid fits in 200 steps follows the
+(N(0, 0.01²)) and is moved by Adam. Measured over 64 random zero-bias coarse decoders
+(docs/DECODER_PRIOR_LOG.md, session 16): how fast such a grid fits in 200 steps follows the
 fraction of feature space the decoder calls occupied, sigma(10 f(phi)) over isotropic Gaussian
 features phi (correlation 0.64 over the 64; a random decoder is positively homogeneous, so the
 fraction is the same at every feature scale). Decoders that call less than about a fifth of
@@ -14,11 +14,12 @@ empty: the shipped decoder calls 23 % occupied at feature scale 1 and none at 0.
 So this term holds the occupied fraction of isotropic features at a few scales near ``target``:
 ``weight * sum_s (mean sigma(10 f(s z)) - target)²`` with z ~ N(0, I), fresh draws every step
 from a seeded generator. It involves the decoder only, not the data, and is added to the
-encoder phase's and the grid-fitting phase's losses of the level it is set for. Measured (README,
-session 16): over run seeds 0-2 it lifts the coarse decoder's 200-step IoU on ``decoders eval``'s
-rooms by 0.013-0.020, to 0.895-0.898 (random decoders average 0.898), and by 0.012-0.024 on eight
-other rooms (experiment script); not past the protocol's baseline draw (0.905), and SLAM is not
-better with it, so it is ``pretrain --recipe balanced-coarse``, not the default.
+encoder phase's and the grid-fitting phase's losses of the level it is set for. Measured
+(docs/DECODER_PRIOR_LOG.md, session 16): over run seeds 0-2 it lifts the coarse decoder's
+200-step IoU on ``decoders eval``'s rooms by 0.013-0.020, to 0.895-0.898 (random decoders
+average 0.898), and by 0.012-0.024 on eight other rooms (experiment script); not past the
+protocol's baseline draw (0.905), and SLAM is not better with it, so it is ``pretrain --recipe
+balanced-coarse``, not the default.
 """
 
 from __future__ import annotations

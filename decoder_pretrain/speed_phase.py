@@ -4,8 +4,8 @@ What a pretrained decoder is for at run time is a grid that fits quickly: mappin
 level a few dozen Adam steps per keyframe, and ``decoders eval`` measures a level by the IoU of a
 fresh grid after a short budget (200 Adam steps, lr 0.1) against a random frozen decoder's. The
 encoder and grid-fitting phases train the coarse decoder on the loss of its predictions, and
-measured here that makes it a *slower* prior than an untrained one at 2 m voxels (README, "Status
-of the decoder prior": sessions 8-13). Gradients of the short-budget result itself, through the
+measured here that makes it a *slower* prior than an untrained one at 2 m voxels
+(docs/DECODER_PRIOR_LOG.md, sessions 8-13). Gradients of the short-budget result itself, through the
 unrolled 200-step fit, are useless: the result is chaotic in the decoder weights (two batch
 streams give meta-gradients of cosine -0.35; a 0.01 step down the gradient raises the loss).
 
@@ -20,7 +20,7 @@ each pair, normalised, weight their direction; Adam steps the weights by ``step`
 tensor's RMS along the result. The Gaussian smoothing (``sigma``) is what makes the chaotic
 objective optimisable: the expectation over perturbations is smooth even where the fit is not.
 
-Measured (README, "Status of the decoder prior", session 14): 100 updates lift the coarse
+Measured (docs/DECODER_PRIOR_LOG.md, session 14): 100 updates lift the coarse
 decoder's 200-step IoU on ``decoders eval``'s held-out rooms from 0.878 to 0.902, the first method
 here that lifts it at all, but not past a random decoder's 0.905; more updates wander between
 0.89 and 0.90. So it is ``pretrain --recipe fast-coarse``, not the default.

@@ -140,7 +140,7 @@ def held_out_levels() -> dict[str, LevelSettings]:
     steps made it a better 200-step prior than a random decoder (measured); evolution strategies on
     that figure (:func:`fast_coarse_levels`) bring it to about the random decoder's. Fine crops with the
     protocol's point density (50k or 25k fitted points) meet the fine ``decoders eval`` targets
-    but map worse in SLAM (session 8, README), so the fine crops stay at 200k."""
+    but map worse in SLAM (docs/DECODER_PRIOR_LOG.md, session 8), so the fine crops stay at 200k."""
     levels = sparse_levels()
     dense = {"region_points": 200_000, "held_out_points": 100_000}
     mid, fine = levels["middle"], levels["fine"]
@@ -157,7 +157,7 @@ def mixed_fine_levels() -> dict[str, LevelSettings]:
     default run's middle checkpoint and ``middle.pt``). Meets the fine ``decoders eval`` targets
     (0.9710 / 0.9013 on the protocol rooms, shipped 0.9638 / 0.8889) and maps as well without
     moving objects, but worse with one (session 9, rooms 0-7 x 3 run seeds: mean ATE 0.789 vs
-    0.768 cm static, 0.846 vs 0.774 cm moving object; README), so it is not the default."""
+    0.768 cm static, 0.846 vs 0.774 cm moving object; docs/DECODER_PRIOR_LOG.md), so it is not the default."""
     levels = held_out_levels()
     fine = levels["fine"]
     return {**levels, "fine": replace(fine, fit=replace(fine.fit, region_points_cycle=(50_000, 200_000)))}
@@ -264,7 +264,7 @@ def build_models(level: str, config: TrainConfig) -> tuple[PointCloudEncoder, Oc
     recipe gave a mid decoder that scores as well in ``decoders eval`` (200 / 800 steps / near
     surface 0.9574 / 0.9705 / 0.9046 vs 0.9537 / 0.9707 / 0.9032) but maps worse, e.g. the frame-loss test
     room (Co-Fusion layout, seed 3, run seeds 0 / 1 / 2): 4.84 / 0.90 / 1.63 cm instead of
-    1.49 / 0.85 / 0.93 (README, "Status of the decoder prior")."""
+    1.49 / 0.85 / 0.93 (docs/DECODER_PRIOR_LOG.md, session 10)."""
     key = seeded(config.seed, LEVEL_INDEX[level], 1)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(key)
