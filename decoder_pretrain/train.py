@@ -35,6 +35,7 @@ from torch import Tensor
 
 from nicepipe.atomic import atomic_path
 from nicepipe.decoder_pretrain.balance import BalanceSettings, balance_penalty
+from nicepipe.decoder_pretrain.orthogonality import OrthogonalitySettings, orthogonality_penalty
 from nicepipe.decoder_pretrain.data import (
     CropBatch,
     CropSpec,
@@ -104,6 +105,10 @@ class LevelSettings:
     balance: BalanceSettings | None = field(default=None, metadata=KEY_OPTIONAL)
     """Coarse level: the feature-space balance regulariser, added to the encoder and grid-fitting
     phases' losses (:mod:`~nicepipe.decoder_pretrain.balance`); None: none."""
+    orthogonality: OrthogonalitySettings | None = field(default=None, metadata=KEY_OPTIONAL)
+    """Coarse level: the orthogonality regulariser of the decoder's hidden layers, added to the
+    encoder and grid-fitting phases' losses after the balance term
+    (:mod:`~nicepipe.decoder_pretrain.orthogonality`); None: none."""
 
     @property
     def extent(self) -> tuple[float, float, float]:
@@ -128,24 +133,36 @@ def sparse_levels() -> dict[str, LevelSettings]:
     }
 
 
+def plain_coarse_level() -> LevelSettings:
+    """The coarse level without regularisers (the sparse recipe's; the default until session 21),
+    which ``--recipe fast-coarse`` and ``--recipe balanced-coarse`` add their phase or term to."""
+    return sparse_levels()["coarse"]
+
+
 def held_out_levels() -> dict[str, LevelSettings]:
     """The default recipe (the shipped weights): mid and fine crops carry 200k fitted points (the
     density of ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from,
     more fitting steps, and the fine level continues the mid optimiser as mapping does (about 36
-    minutes here). 5 of 8 ``decoders eval`` targets (sparse: 3). Before sample jitter (session 7)
-    SLAM with these weights was worse (test rooms of seeds 0 / 1 / 2: 3.66 / 1.52 / 1.39 cm vs
-    1.30 / 1.30 / 0.96 with the sparse ones); with it the two are level over rooms 0-7 (mean ATE
-    0.76 cm static for both, README). The coarse level is the sparse one: neither denser crops
-    nor held-out points nor a start from random weights nor meta-training through unrolled grid
-    steps made it a better 200-step prior than a random decoder (measured); evolution strategies on
-    that figure (:func:`fast_coarse_levels`) bring it to about the random decoder's. Fine crops with the
-    protocol's point density (50k or 25k fitted points) meet the fine ``decoders eval`` targets
-    but map worse in SLAM (docs/DECODER_PRIOR_LOG.md, session 8), so the fine crops stay at 200k."""
+    minutes here). Before sample jitter (session 7) SLAM with these weights was worse (test rooms
+    of seeds 0 / 1 / 2: 3.66 / 1.52 / 1.39 cm vs 1.30 / 1.30 / 0.96 with the sparse ones); with it
+    the two are level over rooms 0-7 (mean ATE 0.76 cm static for both, README). Fine crops with
+    the protocol's point density (50k or 25k fitted points) meet the fine ``decoders eval`` targets
+    but map worse in SLAM (docs/DECODER_PRIOR_LOG.md, session 8), so the fine crops stay at 200k.
+
+    The coarse level is the plain one with the feature-space balance term
+    (:mod:`~nicepipe.decoder_pretrain.balance`) and the orthogonality term
+    (:mod:`~nicepipe.decoder_pretrain.orthogonality`) since session 21: without them no trained
+    coarse decoder fitted a fresh grid faster than a random one (evolution strategies,
+    :func:`fast_coarse_levels`, reach about the random decoders' average); with them run seeds
+    0 / 1 / 2 reach 0.9069 / 0.9086 / 0.9071 in ``decoders eval``'s 200 steps against the random
+    baseline's 0.9050, and SLAM is level with the plain level's decoder (rooms 0-7 x run seeds
+    0-2, static and with a moving object; docs/DECODER_PRIOR_LOG.md, session 21). 7 of 8
+    ``decoders eval`` targets (sparse: 3)."""
     levels = sparse_levels()
     dense = {"region_points": 200_000, "held_out_points": 100_000}
     mid, fine = levels["middle"], levels["fine"]
     return {
-        "coarse": levels["coarse"],
+        "coarse": replace(plain_coarse_level(), balance=BalanceSettings(), orthogonality=OrthogonalitySettings()),
         "middle": replace(mid, fit=replace(mid.fit, steps=12_000, grid_life=200, **dense)),
         "fine": replace(fine, fit=replace(fine.fit, steps=6000, mid_warmup=200, decoder_lr=1e-2, fresh_fine_optimizer=False, **dense)),
     }
@@ -168,24 +185,23 @@ COARSE_SPEED_UPDATES = 100
 
 
 def fast_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the fitting-speed phase after
-    the coarse level's grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
+    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the plain coarse level
+    (:func:`plain_coarse_level`) and the fitting-speed phase after its grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
     enough). Measured on an AMD EPYC (AVX2), 2 threads: 100 updates (12.3 min; the coarse level
     13.9 min instead of 1.7) lift the coarse 200-step IoU on ``decoders eval``'s rooms from 0.8779
     (the same run without them) to 0.9016, still below the random baseline's 0.9050, and would put
     ``pretrain --level all`` at 59 min there (the issue allows 60), so it is not the default
     (README, "Status of the decoder prior")."""
-    levels = held_out_levels()
-    return {**levels, "coarse": replace(levels["coarse"], speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
+    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
 
 
 def balanced_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the feature-space balance
-    regulariser on the coarse decoder in its encoder and grid-fitting phases (mid and fine
-    identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
-    says why, the README what it measured)."""
-    levels = held_out_levels()
-    return {**levels, "coarse": replace(levels["coarse"], balance=BalanceSettings())}
+    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the plain coarse level and
+    the feature-space balance regulariser alone in its encoder and grid-fitting phases (mid and
+    fine identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
+    says why, docs/DECODER_PRIOR_LOG.md what it measured): the default's coarse level without the
+    orthogonality term (session 16's recipe)."""
+    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), balance=BalanceSettings())}
 
 
 RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels, "fast-coarse": fast_coarse_levels,
@@ -254,6 +270,17 @@ def interpolate_crops(geometry: FeatureGrid, grids: Tensor, local_points: Tensor
     rows, w = geometry.corners(local_points.reshape(-1, 3))
     rows = rows + (torch.arange(b, device=rows.device).repeat_interleave(m) * geometry.num_vertices)[:, None]
     return F.embedding_bag(rows, grid_table(grids), per_sample_weights=w, mode="sum")
+
+
+def _coarse_regularisers(decoder: OccupancyDecoder, settings: LevelSettings, gen: torch.Generator) -> dict[str, Tensor]:
+    """The weighted coarse-decoder terms a level asks for (balance, then orthogonality), by name;
+    the balance term draws its features from ``gen``."""
+    terms: dict[str, Tensor] = {}
+    if settings.balance is not None:
+        terms["balance"] = balance_penalty(decoder, settings.balance, gen)
+    if settings.orthogonality is not None:
+        terms["orthogonality"] = settings.orthogonality.weight * orthogonality_penalty(decoder)
+    return terms
 
 
 def build_models(level: str, config: TrainConfig) -> tuple[PointCloudEncoder, OccupancyDecoder]:
@@ -447,10 +474,10 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
             r = decoder(points, torch.cat([mid, torch.zeros_like(mid)], dim=1)).abs()
             return settings.reg_weight * (r.mean() + r.pow(2).mean())
         regulariser = zero_residual
-    elif settings.balance is not None:
-        def balance(slot, points, gen):  # noqa: ANN001, ANN202 - the decoder alone, on features drawn from the step's generator
-            return balance_penalty(decoder, settings.balance, gen)
-        regulariser = balance
+    elif settings.balance is not None or settings.orthogonality is not None:
+        def coarse_terms(slot, points, gen):  # noqa: ANN001, ANN202 - the decoder alone, on features drawn from the step's generator
+            return sum(_coarse_regularisers(decoder, settings, gen).values())
+        regulariser = coarse_terms
     path = Path(checkpoint_dir) / f"{level}.fit.ckpt"
     start, losses = 0, []
     if resume and path.is_file():
@@ -592,6 +619,8 @@ def train_level(
     exact = level == "fine" and settings.residual == "exact"
     if settings.balance is not None and level != "coarse":
         raise NicepipeError(f"the feature-space balance regulariser is for the coarse decoder (feature only), not {level!r}")
+    if settings.orthogonality is not None and level != "coarse":
+        raise NicepipeError(f"the orthogonality regulariser is for the coarse decoder, not {level!r}")
     if level == "fine" and settings.residual not in ("exact", "regularised"):
         raise NicepipeError(f"fine residual must be 'exact' or 'regularised', got {settings.residual!r}")
     if exact:
@@ -628,10 +657,10 @@ def train_level(
             reg = residual.mean() + residual.pow(2).mean()
             loss = loss + settings.reg_weight * reg
             entry["zero_residual_max"] = float(residual.detach().max())
-        if settings.balance is not None:
-            reg = balance_penalty(decoder, settings.balance, torch.Generator().manual_seed(seeded(config.seed, LEVEL_INDEX[level], 4, it)))
-            loss = loss + reg
-            entry["balance"] = float(reg.detach())
+        terms = _coarse_regularisers(decoder, settings, torch.Generator().manual_seed(seeded(config.seed, LEVEL_INDEX[level], 4, it)))
+        if terms:
+            loss = loss + sum(terms.values())
+            entry.update({name: float(t.detach()) for name, t in terms.items()})
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

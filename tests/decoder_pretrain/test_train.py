@@ -410,7 +410,8 @@ def test_fine_stage_continues_the_mid_optimiser_unless_asked(pools, fresh):
     assert int(phase.slots[0].optimizer.state[mid]["step"]) == (1 if fresh else 3)
     # the sparse recipe was trained with a fresh optimiser, the held-out (default) recipe continues it
     assert RECIPES["sparse"]()["fine"].fit.fresh_fine_optimizer and not RECIPES["held-out"]()["fine"].fit.fresh_fine_optimizer
-    assert RECIPES["held-out"]()["coarse"] == RECIPES["sparse"]()["coarse"]
+    # the default coarse level is the sparse one plus its two regularisers (session 21)
+    assert replace(RECIPES["held-out"]()["coarse"], balance=None, orthogonality=None) == RECIPES["sparse"]()["coarse"]
     assert TrainConfig().levels == RECIPES["held-out"]()
 
 
@@ -471,3 +472,37 @@ def test_balance_regulariser_moves_the_coarse_decoders_feature_space_toward_its_
     wrong = replace(base, levels={**base.levels, "middle": replace(base.levels["middle"], balance=balance)})
     with pytest.raises(NicepipeError, match="coarse decoder"):
         _train("middle", wrong, pools, tmp_path / "mid")
+
+
+def test_orthogonality_regulariser_makes_the_coarse_decoders_hidden_layers_orthogonal(pools, tmp_path):
+    """With the orthogonality term (encoder and grid-fitting phases) the trained coarse decoder's
+    hidden layers are nearer orthogonal than the same run's without it; the term is logged, the
+    run is deterministic and resumes bit for bit, and another level refuses it."""
+    from nicepipe.decoder_pretrain.orthogonality import OrthogonalitySettings, orthogonality_penalty
+
+    base = tiny_config(6, fit_steps=6)
+    ortho = OrthogonalitySettings(weight=100.0)
+    cfg = replace(base, levels={**base.levels, "coarse": replace(base.levels["coarse"], orthogonality=ortho)})
+    runs = [_train("coarse", c, pools, tmp_path / name) for c, name in ((base, "plain"), (cfg, "a"), (cfg, "b"))]
+    with torch.no_grad():
+        penalty = [float(orthogonality_penalty(load_decoder(r.weights, "coarse"))) for r in runs]
+    assert penalty[1] < 0.95 * penalty[0], penalty  # 12 Adam steps at lr 2e-3 move the weights by about 1 %
+    assert all("orthogonality" in h for h in runs[1].history) and not any("orthogonality" in h for h in runs[0].history)
+    sa, sb = _state(runs[1].weights, "coarse"), _state(runs[2].weights, "coarse")
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    for stop in (4, 8):  # inside the encoder phase, inside the grid-fitting phase
+        assert _train("coarse", cfg, pools, tmp_path / f"stop{stop}", stop_after=stop) is None
+        resumed = _state(_train("coarse", cfg, pools, tmp_path / f"stop{stop}", resume=True).weights, "coarse")
+        assert all(torch.equal(sa[k], resumed[k]) for k in sa), stop
+    wrong = replace(base, levels={**base.levels, "middle": replace(base.levels["middle"], orthogonality=ortho)})
+    with pytest.raises(NicepipeError, match="coarse decoder"):
+        _train("middle", wrong, pools, tmp_path / "mid")
+
+
+def test_cli_pretrain_default_coarse_has_both_regularisers_tiny(nicepipe, tmp_path):
+    out = tmp_path / "weights"
+    r = nicepipe("pretrain", "--level", "coarse", "--iters", "2", "--rooms", "1", "--out", out, "--threads", "1")
+    assert r.exit_code == 0, r
+    entry = json.loads((out / "pretrain.json").read_text())["levels"]["coarse"]
+    assert entry["settings"]["orthogonality"]["weight"] > 0 and entry["settings"]["balance"]["weight"] > 0
+    assert read_decoder_metadata(out / "coarse.pt")["settings"]["orthogonality"] == entry["settings"]["orthogonality"]
