@@ -447,6 +447,27 @@ def test_the_cli_offers_every_recipe():
     assert list(option.type.choices) == list(RECIPES) and option.default == next(iter(RECIPES))
 
 
+def _coarse_regulariser_runs(name: str, settings, pools, tmp_path) -> list:  # noqa: ANN001
+    """Tiny coarse runs without and twice with the regulariser ``name`` (a ``LevelSettings`` field)
+    set to ``settings``; checks what every coarse regulariser owes: the term is logged, the run is
+    deterministic and resumes bit for bit from inside either phase, and another level refuses it.
+    Returns the three runs (plain, with, with)."""
+    base = tiny_config(6, fit_steps=6)
+    cfg = replace(base, levels={**base.levels, "coarse": replace(base.levels["coarse"], **{name: settings})})
+    runs = [_train("coarse", c, pools, tmp_path / label) for c, label in ((base, "plain"), (cfg, "a"), (cfg, "b"))]
+    assert all(name in h for h in runs[1].history) and not any(name in h for h in runs[0].history)
+    sa, sb = _state(runs[1].weights, "coarse"), _state(runs[2].weights, "coarse")
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    for stop in (4, 8):  # inside the encoder phase, inside the grid-fitting phase: resuming draws the same features
+        assert _train("coarse", cfg, pools, tmp_path / f"stop{stop}", stop_after=stop) is None
+        resumed = _state(_train("coarse", cfg, pools, tmp_path / f"stop{stop}", resume=True).weights, "coarse")
+        assert all(torch.equal(sa[k], resumed[k]) for k in sa), stop
+    wrong = replace(base, levels={**base.levels, "middle": replace(base.levels["middle"], **{name: settings})})
+    with pytest.raises(NicepipeError, match="coarse decoder"):
+        _train("middle", wrong, pools, tmp_path / "mid")
+    return runs
+
+
 def test_balance_regulariser_moves_the_coarse_decoders_feature_space_toward_its_target(pools, tmp_path):
     """With the balance term (encoder and grid-fitting phases) the trained coarse decoder's occupied
     fraction of isotropic features lies nearer the target than the same run's without it; the
@@ -454,23 +475,11 @@ def test_balance_regulariser_moves_the_coarse_decoders_feature_space_toward_its_
     from nicepipe.decoder_pretrain.balance import BalanceSettings, occupied_fraction
 
     target = 0.6
-    base = tiny_config(6, fit_steps=6)
     balance = BalanceSettings(weight=100.0, target=target, scales=(1.0,), samples=512)
-    cfg = replace(base, levels={**base.levels, "coarse": replace(base.levels["coarse"], balance=balance)})
-    runs = [_train("coarse", c, pools, tmp_path / name) for c, name in ((base, "plain"), (cfg, "a"), (cfg, "b"))]
+    runs = _coarse_regulariser_runs("balance", balance, pools, tmp_path)
     with torch.no_grad():
         fraction = [float(occupied_fraction(load_decoder(r.weights, "coarse"), 1.0, 8192, torch.Generator().manual_seed(1))) for r in runs]
     assert abs(fraction[1] - target) < 0.5 * abs(fraction[0] - target), fraction
-    assert all("balance" in h for h in runs[1].history) and not any("balance" in h for h in runs[0].history)
-    sa, sb = _state(runs[1].weights, "coarse"), _state(runs[2].weights, "coarse")
-    assert all(torch.equal(sa[k], sb[k]) for k in sa)
-    for stop in (4, 8):  # inside the encoder phase, inside the grid-fitting phase: resuming draws the same features
-        assert _train("coarse", cfg, pools, tmp_path / f"stop{stop}", stop_after=stop) is None
-        resumed = _state(_train("coarse", cfg, pools, tmp_path / f"stop{stop}", resume=True).weights, "coarse")
-        assert all(torch.equal(sa[k], resumed[k]) for k in sa), stop
-    wrong = replace(base, levels={**base.levels, "middle": replace(base.levels["middle"], balance=balance)})
-    with pytest.raises(NicepipeError, match="coarse decoder"):
-        _train("middle", wrong, pools, tmp_path / "mid")
 
 
 def test_orthogonality_regulariser_makes_the_coarse_decoders_hidden_layers_orthogonal(pools, tmp_path):
@@ -479,23 +488,10 @@ def test_orthogonality_regulariser_makes_the_coarse_decoders_hidden_layers_ortho
     run is deterministic and resumes bit for bit, and another level refuses it."""
     from nicepipe.decoder_pretrain.orthogonality import OrthogonalitySettings, orthogonality_penalty
 
-    base = tiny_config(6, fit_steps=6)
-    ortho = OrthogonalitySettings(weight=100.0)
-    cfg = replace(base, levels={**base.levels, "coarse": replace(base.levels["coarse"], orthogonality=ortho)})
-    runs = [_train("coarse", c, pools, tmp_path / name) for c, name in ((base, "plain"), (cfg, "a"), (cfg, "b"))]
+    runs = _coarse_regulariser_runs("orthogonality", OrthogonalitySettings(weight=100.0), pools, tmp_path)
     with torch.no_grad():
         penalty = [float(orthogonality_penalty(load_decoder(r.weights, "coarse"))) for r in runs]
     assert penalty[1] < 0.95 * penalty[0], penalty  # 12 Adam steps at lr 2e-3 move the weights by about 1 %
-    assert all("orthogonality" in h for h in runs[1].history) and not any("orthogonality" in h for h in runs[0].history)
-    sa, sb = _state(runs[1].weights, "coarse"), _state(runs[2].weights, "coarse")
-    assert all(torch.equal(sa[k], sb[k]) for k in sa)
-    for stop in (4, 8):  # inside the encoder phase, inside the grid-fitting phase
-        assert _train("coarse", cfg, pools, tmp_path / f"stop{stop}", stop_after=stop) is None
-        resumed = _state(_train("coarse", cfg, pools, tmp_path / f"stop{stop}", resume=True).weights, "coarse")
-        assert all(torch.equal(sa[k], resumed[k]) for k in sa), stop
-    wrong = replace(base, levels={**base.levels, "middle": replace(base.levels["middle"], orthogonality=ortho)})
-    with pytest.raises(NicepipeError, match="coarse decoder"):
-        _train("middle", wrong, pools, tmp_path / "mid")
 
 
 def test_cli_pretrain_orthogonal_coarse_tiny(nicepipe, tmp_path):
