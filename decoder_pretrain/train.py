@@ -133,12 +133,6 @@ def sparse_levels() -> dict[str, LevelSettings]:
     }
 
 
-def plain_coarse_level() -> LevelSettings:
-    """The coarse level without regularisers (the sparse and default recipes'), which
-    ``--recipe fast-coarse``, ``balanced-coarse`` and ``orthogonal-coarse`` add their phase or terms to."""
-    return sparse_levels()["coarse"]
-
-
 def held_out_levels() -> dict[str, LevelSettings]:
     """The default recipe (the shipped weights): mid and fine crops carry 200k fitted points (the
     density of ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from,
@@ -152,14 +146,14 @@ def held_out_levels() -> dict[str, LevelSettings]:
 
     The coarse level is the plain one: no trained coarse decoder without regularisers fitted a
     fresh grid faster than a random one (evolution strategies, :func:`fast_coarse_levels`, reach
-    about the random decoders' average). :func:`orthogonal_coarse_levels`' does, and maps level
-    with it on rooms 0-7, but loses track in the frame-loss test (docs/DECODER_PRIOR_LOG.md,
-    session 21), so it is not the default."""
+    about the random decoders' average). The decoder of :func:`orthogonal_coarse_levels` does, and
+    maps level with it on rooms 0-7, but loses track in the frame-loss test
+    (docs/DECODER_PRIOR_LOG.md, session 21), so it is not the default."""
     levels = sparse_levels()
     dense = {"region_points": 200_000, "held_out_points": 100_000}
     mid, fine = levels["middle"], levels["fine"]
     return {
-        "coarse": plain_coarse_level(),
+        "coarse": levels["coarse"],
         "middle": replace(mid, fit=replace(mid.fit, steps=12_000, grid_life=200, **dense)),
         "fine": replace(fine, fit=replace(fine.fit, steps=6000, mid_warmup=200, decoder_lr=1e-2, fresh_fine_optimizer=False, **dense)),
     }
@@ -182,22 +176,24 @@ COARSE_SPEED_UPDATES = 100
 
 
 def fast_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the plain coarse level
-    (:func:`plain_coarse_level`) and the fitting-speed phase after its grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
+    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the fitting-speed phase after
+    the coarse level's grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
     enough). Measured on an AMD EPYC (AVX2), 2 threads: 100 updates (12.3 min; the coarse level
     13.9 min instead of 1.7) lift the coarse 200-step IoU on ``decoders eval``'s rooms from 0.8779
     (the same run without them) to 0.9016, still below the random baseline's 0.9050, and would put
     ``pretrain --level all`` at 59 min there (the issue allows 60), so it is not the default
     (README, "Status of the decoder prior")."""
-    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
+    levels = held_out_levels()
+    return {**levels, "coarse": replace(levels["coarse"], speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
 
 
 def balanced_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the plain coarse level and
-    the feature-space balance regulariser alone in its encoder and grid-fitting phases (mid and
-    fine identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
+    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the feature-space balance
+    regulariser on the coarse decoder in its encoder and grid-fitting phases (mid and fine
+    identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
     says why, docs/DECODER_PRIOR_LOG.md what it measured)."""
-    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), balance=BalanceSettings())}
+    levels = held_out_levels()
+    return {**levels, "coarse": replace(levels["coarse"], balance=BalanceSettings())}
 
 
 def orthogonal_coarse_levels() -> dict[str, LevelSettings]:

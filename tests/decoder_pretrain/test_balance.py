@@ -11,7 +11,7 @@ import torch
 
 from nicepipe.decoder_pretrain.balance import BalanceSettings, balance_penalty, occupied_fraction
 from nicepipe.decoder_pretrain.record import settings_key
-from nicepipe.decoder_pretrain.train import RECIPES, held_out_levels, plain_coarse_level
+from nicepipe.decoder_pretrain.train import RECIPES, held_out_levels
 from nicepipe.pipeline.decoders import OccupancyDecoder
 
 
@@ -66,7 +66,7 @@ def test_only_the_balanced_recipes_coarse_levels_have_it_and_the_default_key_is_
     balanced, default = RECIPES["balanced-coarse"](), held_out_levels()
     assert balanced["coarse"].balance == BalanceSettings()
     assert balanced["middle"] == default["middle"] and balanced["fine"] == default["fine"]  # --level coarse alone is enough
-    assert replace(balanced["coarse"], balance=None) == plain_coarse_level() == default["coarse"]
+    assert replace(balanced["coarse"], balance=None) == default["coarse"]
     with_it = {"balanced-coarse", "orthogonal-coarse"}
     assert all((v.balance is not None) == (name in with_it and level == "coarse")
                for name, make in RECIPES.items() for level, v in make().items())
