@@ -60,6 +60,10 @@ class SceneConfig:
     must carve; on a synthetic room that carving failed or not depending on where the bound put
     the grid vertices (median depth error after the first mapping 0.6 cm with one bound, 18 cm
     with the bound moved by 10 cm). False: the paper's initialisation."""
+    coarse_free_space_init: bool = False
+    """The same for the coarse grid, with the frozen coarse decoder. The shipped coarse decoder
+    reads the N(0, 0.01²) start as 27 % occupied; one trained with ``--recipe orthogonal-coarse``
+    reads it as 46 %, and with that start lost track after a frame gap on a synthetic room."""
     hidden_size: int = 32
     """Decoder hidden width."""
     n_blocks: int = 5
@@ -155,9 +159,13 @@ class SceneModel(nn.Module):
 
     @torch.no_grad()
     def start_in_free_space(self) -> None:
-        """Shift the mid grid by :func:`free_space_feature` (``SceneConfig.free_space_init``); for
-        the start of a run only: a model about to load a checkpoint does not need the fit."""
-        self.grids.middle.features += free_space_feature(self.middle_decoder, self.grids.bound, self.config.channels)
+        """Shift the mid grid (``SceneConfig.free_space_init``) and the coarse grid
+        (``coarse_free_space_init``) by :func:`free_space_feature`; for the start of a run only: a
+        model about to load a checkpoint does not need the fit."""
+        if self.config.free_space_init:
+            self.grids.middle.features += free_space_feature(self.middle_decoder, self.grids.bound, self.config.channels)
+        if self.config.coarse_free_space_init:
+            self.grids.coarse.features += free_space_feature(self.coarse_decoder, self.grids.coarse.bound, self.config.channels)
 
     @property
     def bound(self) -> Tensor:
@@ -244,7 +252,7 @@ def free_space_feature(decoder: OccupancyDecoder, bound: Tensor, channels: int, 
     feature = torch.zeros(channels, device=device, requires_grad=True)
     optimizer = torch.optim.Adam([feature], lr=0.05)
     with torch.enable_grad():
-        embedded = decoder.embedding(points).detach()
+        embedded = None if decoder.embedding is None else decoder.embedding(points).detach()
         for _ in range(steps):
             logit = decoder(points, feature.expand(n_points, channels), embedded)
             loss = (logit - FREE_SPACE_LOGIT).square().mean()

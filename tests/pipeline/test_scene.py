@@ -141,3 +141,23 @@ def test_start_in_free_space_makes_the_mid_level_empty_and_is_deterministic():
     # the sparse-recipe mid decoder read the N(0, 0.01^2) start as 78 % occupied, the shipped one 18 %
     assert after.mean() < 0.05 and (after < 0.5).all() and after.mean() < before.mean()
     assert torch.equal(scenes[0].grids.middle.features, scenes[1].grids.middle.features)
+
+
+def test_coarse_free_space_start_is_opt_in_and_empties_the_coarse_level():
+    from nicepipe.pipeline.decoders import load_pretrained
+
+    config = SceneConfig()
+    decoders = load_pretrained(None, config.architecture())
+    plain = SceneModel(BOUND, config, decoders, torch.Generator().manual_seed(0))
+    shifted = SceneModel(BOUND, SceneConfig(coarse_free_space_init=True), decoders, torch.Generator().manual_seed(0))
+    start = plain.grids.coarse.features.clone()
+    pts = _points(2000)
+    with torch.no_grad():
+        before = shifted.query(pts, "middle", with_coarse=True).coarse_logit
+        plain.start_in_free_space()
+        shifted.start_in_free_space()
+        after = shifted.query(pts, "middle", with_coarse=True).coarse_logit
+    assert torch.equal(plain.grids.coarse.features, start)  # the paper's start unless asked
+    assert torch.equal(plain.grids.middle.features, shifted.grids.middle.features)
+    # the shipped coarse decoder reads the N(0, 0.01^2) start as about 27 % occupied
+    assert occupancy_from_logit(after).mean() < 0.05 < occupancy_from_logit(before).mean()
