@@ -124,7 +124,7 @@ def reconstruct(
     else:
         bound, bound_info = resolve_bound(config, seq, frames, first_pose)
     scene = SceneModel(torch.as_tensor(bound, dtype=torch.float32), config.scene, build_decoders(config), generator)
-    if not resume and (config.scene.free_space_init or config.scene.coarse_free_space_init):
+    if not resume and (config.scene.free_space_init or config.scene.coarse_start_logit is not None):
         scene.start_in_free_space()
     scene = scene.to(device)
     scheduler = Scheduler(seq, frames, config, scene, first_pose)

@@ -60,10 +60,14 @@ class SceneConfig:
     must carve; on a synthetic room that carving failed or not depending on where the bound put
     the grid vertices (median depth error after the first mapping 0.6 cm with one bound, 18 cm
     with the bound moved by 10 cm). False: the paper's initialisation."""
-    coarse_free_space_init: bool = False
-    """The same for the coarse grid, with the frozen coarse decoder. The shipped coarse decoder
-    reads the N(0, 0.01²) start as 27 % occupied; one trained with ``--recipe orthogonal-coarse``
-    reads it as 46 %, and with that start lost track after a frame gap on a synthetic room."""
+    coarse_start_logit: float | None = None
+    """The coarse grid shifted at the start by one constant feature for which the frozen coarse
+    decoder reads this logit (as ``free_space_init`` does for the mid grid); None: the paper's
+    N(0, 0.01²) start as it is. Tracking renders coarse occupancy wherever the map has seen
+    nothing, so what a coarse decoder happens to read from the unfitted start is what the camera
+    sees after a frame gap: the shipped coarse decoder reads logit -0.10 (27 % occupied), one
+    trained with ``--recipe orthogonal-coarse`` -0.017 (46 %), and lost track after a gap on a
+    synthetic room; at -0.5 (free) both map worse (docs/DECODER_PRIOR_LOG.md, session 22)."""
     hidden_size: int = 32
     """Decoder hidden width."""
     n_blocks: int = 5
@@ -160,12 +164,13 @@ class SceneModel(nn.Module):
     @torch.no_grad()
     def start_in_free_space(self) -> None:
         """Shift the mid grid (``SceneConfig.free_space_init``) and the coarse grid
-        (``coarse_free_space_init``) by :func:`free_space_feature`; for the start of a run only: a
+        (``coarse_start_logit``) by :func:`free_space_feature`; for the start of a run only: a
         model about to load a checkpoint does not need the fit."""
         if self.config.free_space_init:
             self.grids.middle.features += free_space_feature(self.middle_decoder, self.grids.bound, self.config.channels)
-        if self.config.coarse_free_space_init:
-            self.grids.coarse.features += free_space_feature(self.coarse_decoder, self.grids.coarse.bound, self.config.channels)
+        if self.config.coarse_start_logit is not None:
+            self.grids.coarse.features += free_space_feature(self.coarse_decoder, self.grids.coarse.bound, self.config.channels,
+                                                             target=self.config.coarse_start_logit)
 
     @property
     def bound(self) -> Tensor:
@@ -241,8 +246,9 @@ class SceneModel(nn.Module):
 FREE_SPACE_LOGIT = -0.5
 
 
-def free_space_feature(decoder: OccupancyDecoder, bound: Tensor, channels: int, *, steps: int = 60, n_points: int = 2048) -> Tensor:
-    """(channels,) a constant feature for which ``decoder`` gives logit ``FREE_SPACE_LOGIT`` at
+def free_space_feature(decoder: OccupancyDecoder, bound: Tensor, channels: int, *, target: float = FREE_SPACE_LOGIT,
+                       steps: int = 60, n_points: int = 2048) -> Tensor:
+    """(channels,) a constant feature for which ``decoder`` gives logit ``target`` at
     points spread over ``bound``: a least-squares fit with Adam from zero, on its own fixed seed
     (deterministic, and the run's random stream is untouched)."""
     g = torch.Generator().manual_seed(0)
@@ -255,7 +261,7 @@ def free_space_feature(decoder: OccupancyDecoder, bound: Tensor, channels: int, 
         embedded = None if decoder.embedding is None else decoder.embedding(points).detach()
         for _ in range(steps):
             logit = decoder(points, feature.expand(n_points, channels), embedded)
-            loss = (logit - FREE_SPACE_LOGIT).square().mean()
+            loss = (logit - target).square().mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

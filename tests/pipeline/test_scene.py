@@ -143,21 +143,28 @@ def test_start_in_free_space_makes_the_mid_level_empty_and_is_deterministic():
     assert torch.equal(scenes[0].grids.middle.features, scenes[1].grids.middle.features)
 
 
-def test_coarse_free_space_start_is_opt_in_and_empties_the_coarse_level():
+def test_coarse_start_logit_is_opt_in_and_sets_what_the_coarse_decoder_reads():
     from nicepipe.pipeline.decoders import load_pretrained
 
-    config = SceneConfig()
-    decoders = load_pretrained(None, config.architecture())
-    plain = SceneModel(BOUND, config, decoders, torch.Generator().manual_seed(0))
-    shifted = SceneModel(BOUND, SceneConfig(coarse_free_space_init=True), decoders, torch.Generator().manual_seed(0))
-    start = plain.grids.coarse.features.clone()
+    decoders = load_pretrained(None, SceneConfig().architecture())
     pts = _points(2000)
-    with torch.no_grad():
-        before = shifted.query(pts, "middle", with_coarse=True).coarse_logit
-        plain.start_in_free_space()
-        shifted.start_in_free_space()
-        after = shifted.query(pts, "middle", with_coarse=True).coarse_logit
+
+    def started(target: float | None) -> SceneModel:
+        scene = SceneModel(BOUND, SceneConfig(coarse_start_logit=target), decoders, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            scene.start_in_free_space()
+        return scene
+
+    plain = started(None)
+    start = SceneModel(BOUND, SceneConfig(), decoders, torch.Generator().manual_seed(0)).grids.coarse.features
     assert torch.equal(plain.grids.coarse.features, start)  # the paper's start unless asked
-    assert torch.equal(plain.grids.middle.features, shifted.grids.middle.features)
-    # the shipped coarse decoder reads the N(0, 0.01^2) start as about 27 % occupied
-    assert occupancy_from_logit(after).mean() < 0.05 < occupancy_from_logit(before).mean()
+    with torch.no_grad():
+        before = plain.query(pts, "middle", with_coarse=True).coarse_logit
+    # the shipped coarse decoder reads the N(0, 0.01^2) start as logit -0.10 (27 % occupied)
+    assert abs(float(before.mean()) + 0.10) < 0.01
+    for target in (-0.5, 0.2):
+        shifted = started(target)
+        assert torch.equal(shifted.grids.middle.features, plain.grids.middle.features)
+        with torch.no_grad():
+            logit = shifted.query(pts, "middle", with_coarse=True).coarse_logit
+        assert abs(float(logit.mean()) - target) < 0.02 and float(logit.std()) < 0.05
