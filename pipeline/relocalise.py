@@ -23,12 +23,18 @@ from scipy.spatial import cKDTree
 
 from nicepipe.o3d import open3d
 from nicepipe.pipeline import poses
-from nicepipe.pipeline.camera import Camera, backproject
+from nicepipe.pipeline.camera import Camera, backproject, in_image, project
+from nicepipe.pipeline.global_registration import register
 
 # coarse to fine: (voxel for downsampling, largest correspondence distance), metres
 SCALES = ((0.08, 0.30), (0.04, 0.12), (0.02, 0.05))
 ICP_ITERATIONS = 30
 CONVERGED = 1e-6  # step length (metres + radians) below which the iterations stop
+CONTRADICTION_MARGIN = 0.10  # metres in front of the observed depth that a keyframe point must be to contradict a pose
+# A contradiction is harder evidence than a missing match: on 8 synthetic gaps (ground-truth
+# keyframes) right poses contradicted 0.3-0.9 % of the points they see, the wrong ones 6-23 %, while
+# a wrong pose's inlier fraction was up to 0.35 above the right one's (a box room turned by 90 degrees).
+CONTRADICTION_WEIGHT = 10.0
 
 
 @dataclass(frozen=True)
@@ -48,10 +54,14 @@ def relocalise(
     keyframes: list[tuple[np.ndarray, np.ndarray]],
     *,
     depth_max: float = 8.0,
+    global_search: bool = True,
 ) -> Relocalisation | None:
-    """Pose of a camera with ``depth`` (H, W), starting from ``start`` (4, 4) c2w, registered to
-    ``keyframes`` [(depth (H, W), c2w (4, 4)), ...]; None when either side has no valid depth."""
-    o3d = open3d()
+    """Pose of a camera with ``depth`` (H, W) registered to ``keyframes`` [(depth (H, W), c2w
+    (4, 4)), ...] by ICP from ``start`` (4, 4) c2w and, with ``global_search``, from each pose
+    :func:`~nicepipe.pipeline.global_registration.register` proposes; of those the one with the
+    largest inlier fraction less ``CONTRADICTION_WEIGHT`` times the fraction of keyframe points it
+    puts in front of the frame's depth (:func:`contradiction`). None when either side has no valid
+    depth."""
 
     def valid(d: np.ndarray) -> np.ndarray:
         d = np.nan_to_num(np.asarray(d, dtype=np.float64), nan=0.0)
@@ -59,13 +69,31 @@ def relocalise(
 
     source_points = backproject(camera, valid(depth))
     target_points = [backproject(camera, valid(d), np.asarray(c2w, dtype=np.float64)) for d, c2w in keyframes]
+    viewpoints = np.array([np.asarray(c2w, dtype=np.float64)[:3, 3] for (d, c2w), p in zip(keyframes, target_points) if len(p)])
     target_points = [p for p in target_points if len(p)]
     if len(source_points) == 0 or not target_points:
         return None
+    o3d = open3d()
+    target_all = np.concatenate(target_points)
     source_full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source_points))
-    target_full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(target_points)))
-    pose = np.array(start, dtype=np.float64)
-    fitness = rmse = None
+    target_full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target_all))
+    starts = [np.array(start, dtype=np.float64)]
+    if global_search:
+        starts += [c.pose for c in register(source_points, target_all, viewpoints)]
+    best: tuple[float, Relocalisation] | None = None
+    for begin in starts:
+        found = _icp_coarse_to_fine(source_full, target_full, begin)
+        if found is None:
+            continue
+        score = found.fitness - CONTRADICTION_WEIGHT * contradiction(camera, valid(depth), target_all, found.c2w)
+        if best is None or score > best[0]:
+            best = (score, found)
+    return None if best is None else best[1]
+
+
+def _icp_coarse_to_fine(source_full, target_full, start: np.ndarray) -> Relocalisation | None:  # noqa: ANN001 - Open3D clouds
+    o3d = open3d()
+    pose, fitness, rmse = start, None, None
     for voxel, distance in SCALES:
         source = np.asarray(source_full.voxel_down_sample(voxel).points)
         target = target_full.voxel_down_sample(voxel)
@@ -76,6 +104,21 @@ def relocalise(
     if fitness is None:
         return None
     return Relocalisation(pose, fitness, rmse)
+
+
+def contradiction(camera: Camera, depth: np.ndarray, world_points: np.ndarray, c2w: np.ndarray, margin: float = CONTRADICTION_MARGIN) -> float:
+    """Of the ``world_points`` that a camera at ``c2w`` sees on a pixel with valid ``depth``, the
+    fraction more than ``margin`` in front of that depth: the frame saw through them, so the pose
+    is wrong (the free-space argument of ``pipeline/free_space.py``; a right pose leaves only
+    what moved)."""
+    u, v, z = project(camera, world_points, c2w)
+    inside = (z > 0) & in_image(camera, u, v)
+    ui, vi = np.round(u[inside]).astype(np.int64), np.round(v[inside]).astype(np.int64)
+    observed = depth[vi, ui]
+    seen = observed > 0
+    if not seen.any():
+        return 0.0
+    return float(np.count_nonzero(z[inside][seen] < observed[seen] - margin)) / int(np.count_nonzero(seen))
 
 
 def point_to_plane_icp(

@@ -7,8 +7,8 @@ import pytest
 
 from nicepipe.datasets.synthetic import make_sequence
 from nicepipe.pipeline import poses
-from nicepipe.pipeline.camera import Camera
-from nicepipe.pipeline.relocalise import point_to_plane_icp, relocalise
+from nicepipe.pipeline.camera import Camera, backproject
+from nicepipe.pipeline.relocalise import contradiction, point_to_plane_icp, relocalise
 
 CAM = Camera(160, 120, 80.0, 80.0, 79.5, 59.5)
 
@@ -54,6 +54,46 @@ def test_relocalise_finds_a_frame_after_a_gap_and_is_deterministic():
     assert a is not None and a.fitness > 0.5
     assert np.linalg.norm(a.c2w[:3, 3] - truth[:3, 3]) < 0.01
     assert a.c2w.tobytes() == b.c2w.tobytes()
+
+
+def _gap(seed: int) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+    """Three views before frames 16-59 of a synthetic Co-Fusion room are dropped, and the depth
+    and true pose of the first frame after the gap."""
+    seq = make_sequence(seed, 72, drop=(16, 60))
+    views = []
+    for i in (0, 8, 15):
+        t = float(seq.time(seq.frames[i]))
+        views.append((seq.render(CAM, t, frame=seq.frames[i]).depth, seq.path.pose(t)))
+    t = float(seq.time(seq.frames[16]))
+    return views, seq.render(CAM, t, frame=seq.frames[16]).depth, seq.path.pose(t)
+
+
+def _error_cm(c2w: np.ndarray, truth: np.ndarray) -> float:
+    return 100 * float(np.linalg.norm(c2w[:3, 3] - truth[:3, 3]))
+
+
+@pytest.mark.parametrize("seed", [4, 6])
+def test_global_search_finds_the_frame_where_icp_from_the_last_pose_does_not(seed):
+    """Room 4: ICP from the last pose (75 cm, 33 degrees away) converges 39 cm off. Room 6: it
+    converges to the room turned by 90 degrees, with more inliers than the right pose has (0.70
+    against 0.54), which the contradiction test rejects."""
+    views, depth, truth = _gap(seed)
+    start = views[-1][1]
+    local = relocalise(CAM, depth, start, views, global_search=False)
+    found = relocalise(CAM, depth, start, views)
+    again = relocalise(CAM, depth, start, views)
+    assert local is not None and _error_cm(local.c2w, truth) > 30
+    assert found is not None and _error_cm(found.c2w, truth) < 1.0
+    assert found.c2w.tobytes() == again.c2w.tobytes()  # lockstep mode: the same pose every time
+
+
+def test_contradiction_is_small_at_the_true_pose_and_large_at_a_wrong_one():
+    views, depth, truth = _gap(4)
+    world = np.concatenate([backproject(CAM, d, c2w) for d, c2w in views])
+    wrong = poses.apply_twist(truth, np.array([0.0, 0.0, 0.5, 0.0, 0.3, 0.0]))  # 50 cm ahead, turned 17 degrees
+    assert contradiction(CAM, depth, world, truth) < 0.02
+    assert contradiction(CAM, depth, world, wrong) > 0.05
+    assert contradiction(CAM, np.zeros_like(depth), world, truth) == 0.0
 
 
 def test_relocalise_without_depth_gives_none():
