@@ -82,6 +82,10 @@ class TrackingConfig:
     ``odometry``, Open3D RGB-D odometry against the previous frame; ``last``, the last pose.
     Measured on a synthetic 160x120 room with 8 frames (12 cm, 5 degrees) dropped (README, "Status
     of the SLAM stage")"""
+    gap_global: bool = True
+    """with ``gap_start: icp``, ICP also from the poses a global registration proposes (FPFH
+    matches and RANSAC, ``pipeline/global_registration.py``), not only from the last pose: ICP alone
+    converges only when the camera moved less than its correspondence distance in the gap"""
     gap_min_fitness: float = 0.3
     """the ICP pose is used only when at least this fraction of the frame's points found a
     keyframe point within 5 cm; else tracking starts from the last pose"""
@@ -122,6 +126,13 @@ class MappingConfig:
     """iterations on the first frame"""
     first_lr_factor: float = 5.0
     """learning-rate multiplier on the first frame (reference code)"""
+    after_gap_iters: int | None = None
+    """iterations for the first frame after a frame loss (``tracking.gap_seconds``), which is then
+    always mapped and made a keyframe: the camera may look at space the map has not seen, and the
+    frames after it track against that map. None: ``first_iters``; 0: as any other frame.
+    Measured on synthetic Co-Fusion rooms with frames 16-59 dropped (README, "Status of the SLAM
+    stage"): rooms 5 and 11 lost track with 0 (14.8 / 137.9 cm) and not with ``first_iters``
+    (0.63 / 1.73 cm)"""
     perturb: bool = True
     """jitter the stratified samples of every iteration (the reference code does not). With fixed
     sample depths free space is only supervised at those depths, and the map renders short from
@@ -192,6 +203,8 @@ class RunConfig:
             raise NicepipeError(f"bound: every minimum must be below its maximum, got {self.bound}")
         if self.tracking.iters < 0 or self.mapping.iters < 1 or self.mapping.every < 1:
             raise NicepipeError("tracking.iters must be >= 0, mapping.iters and mapping.every >= 1")
+        if self.mapping.after_gap_iters is not None and self.mapping.after_gap_iters < 0:
+            raise NicepipeError(f"mapping.after_gap_iters must be >= 0 or null, got {self.mapping.after_gap_iters}")
         if self.tracking.optimizer not in ("adam", "lm"):
             raise NicepipeError(f"tracking.optimizer: expected adam or lm, got {self.tracking.optimizer!r}")
         if self.tracking.gap_start not in ("icp", "odometry", "last"):

@@ -134,7 +134,11 @@ class Scheduler:
         self._frame_cache = {j: f for j, f in self._frame_cache.items() if j in keep}
 
     def should_map(self, j: int) -> bool:
-        return j == 0 or j % self.config.mapping.every == 0 or j == len(self.frames) - 1
+        return j == 0 or j % self.config.mapping.every == 0 or j == len(self.frames) - 1 or self._remaps_after_gap(j)
+
+    def _remaps_after_gap(self, j: int) -> bool:
+        """Whether frame j is the first after a frame loss and ``mapping.after_gap_iters`` asks for it."""
+        return self.config.mapping.after_gap_iters != 0 and j > 0 and self._dt(j) > self.config.tracking.gap_seconds
 
     # ------------------------------------------------------------------ one frame
     def step(self, j: int) -> FrameRecord:
@@ -228,7 +232,7 @@ class Scheduler:
             # the keyframes and the last frame before the gap (the most recent view of the map)
             views = sorted(set(self.keyframes.indices) | {j - 1})
             keyframes = [(self.frame(k).depth.cpu().numpy(), self.poses[k]) for k in views]
-            found = relocalise(self.camera, frame.depth.cpu().numpy(), prev, keyframes)
+            found = relocalise(self.camera, frame.depth.cpu().numpy(), prev, keyframes, global_search=cfg.gap_global)
             if found is not None and found.fitness >= cfg.gap_min_fitness:
                 return poses.orthonormalize(found.c2w), (
                     f"ICP against {len(keyframes)} earlier frames (fitness {found.fitness:.2f}, rmse {100 * found.rmse:.1f} cm)"
@@ -261,6 +265,7 @@ class Scheduler:
     def _map(self, j: int, frame: FrameTensors, rec: FrameRecord) -> None:
         cfg = self.config.mapping
         first = j == 0
+        after_gap = self._remaps_after_gap(j)
         self._frame_cache[j] = frame
         window_ids = select_window(
             self.keyframes, j, self.camera, frame.depth.cpu().numpy(), self.poses, cfg.window, cfg.overlap_pixels, self.generator
@@ -278,7 +283,7 @@ class Scheduler:
             references = [(self.frame(k).depth, self.poses[k]) for k in older]
         result = map_window(
             self.scene, self.camera, window, {k: self.poses[k] for k in window_ids}, cfg, self.config.sampling, self.generator,
-            iters=cfg.first_iters if first else cfg.iters,
+            iters=cfg.first_iters if first or (after_gap and cfg.after_gap_iters is None) else cfg.after_gap_iters if after_gap else cfg.iters,
             lr_factor=cfg.first_lr_factor if first else 1.0,
             optimise_poses=[k for k in window_ids if k != 0],
             frustum=masks,
@@ -293,7 +298,7 @@ class Scheduler:
         self.observed.mark(middle)
         rec.mapped, rec.map_loss, rec.map_seconds = True, result.loss_last, result.seconds
         rec.moving_pixels = result.moving_pixels.get(j)
-        if self.keyframes.should_add(j, first):
+        if self.keyframes.should_add(j, first or after_gap):
             self.keyframes.add(j)
             rec.keyframe = True
         self._forget_frames()

@@ -52,6 +52,8 @@ def test_inherit_from(tmp_path):
         ("mapping.window=1", "mapping.window"),
         ("tracking.optimizer=sgd", "tracking.optimizer: expected adam or lm"),
         ("tracking.gap_start=guess", "tracking.gap_start: expected icp, odometry or last"),
+        ("mapping.after_gap_iters=-1", "mapping.after_gap_iters must be >= 0 or null, got -1"),
+        ("mapping.after_gap_iters=many", "mapping.after_gap_iters: expected int | None"),
         ("noequals", "expected KEY=VALUE"),
     ],
 )

@@ -190,14 +190,18 @@ def test_camera_moving_toward_the_scene_keeps_track(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("test_frame_loss_is_detected_and_tracking_recovers")  # no module fixture to share: may run beside the others
-def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
-    """Frames 16-59 dropped (1.5 s; the camera moves 70 cm in the gap): the gap is logged on the
-    first frame after it, which starts from ICP against the earlier frames and is tracked with
-    ``gap_iters_factor`` times the iterations, and the frames after it are as accurate as those
-    before. Measured (seed 3): ATE 1.49 cm on 1 thread (as here; 1.34 before session 10), frames after the gap 2.0-4.6 cm
-    from the truth (unaligned), 2.62 cm on 2 threads; starting from the last pose instead
-    (``tracking.gap_start=last``, session 3) lost track: ATE 75 cm."""
-    seq_path = make_sequence(tmp_path, "room", 72, layout="cofusion", seed=3, drop=(16, 60))
+@pytest.mark.parametrize("room", [3, 5, 6])
+def test_frame_loss_is_detected_and_tracking_recovers(tmp_path, room):
+    """Frames 16-59 dropped (1.5 s; the camera moves 47-70 cm and turns 26-53 degrees in the gap):
+    the gap is logged on the first frame after it, which starts from ICP against the earlier
+    frames (from the last pose and from the global registration's proposals), is tracked with
+    ``gap_iters_factor`` times the iterations and then mapped with ``first_iters`` as a keyframe,
+    and the frames after it are as accurate as those before. Measured on 1 thread (as here), ATE
+    room 3 / 5 / 6: 0.66 / 0.63 / 1.18 cm; with ICP from the last pose only and the usual mapping
+    (before session 22) 1.45 / 48.3 / 31.0 cm, with the global proposals but the usual mapping
+    1.45 / 14.8 / 2.54; from the last pose without ICP (``tracking.gap_start=last``, session 3)
+    room 3 lost track: ATE 75 cm."""
+    seq_path = make_sequence(tmp_path, "room", 72, layout="cofusion", seed=room, drop=(16, 60))
     run = tmp_path / "run"
     run_slam(seq_path, run)
     rows = log_rows(run)
@@ -207,6 +211,7 @@ def test_frame_loss_is_detected_and_tracking_recovers(tmp_path):
     assert any("tracking from ICP" in w for w in gap[0]["warnings"]), gap[0]["warnings"]
     cfg = load_run_config("cofusion", "room", preset="test").tracking
     assert rows[16]["iters"] == round(cfg.iters * cfg.gap_iters_factor) and rows[17]["iters"] == cfg.iters
+    assert rows[16]["mapped"] and rows[16]["keyframe"]
     ate, errors = ate_cm(run, seq_path)
     assert len(errors) == 28 and np.isfinite(errors).all()
     assert ate < 4.0, f"ATE {ate:.2f} cm"
