@@ -83,7 +83,7 @@ def resolve_bound(config: RunConfig, seq: Sequence, frames: list[int], first_pos
         return np.asarray(config.bound, dtype=np.float64), {"source": "config"}
     from nicepipe.pipeline.bounds import estimate_bound
 
-    bound, info = estimate_bound(seq, first_pose, frames, margin=config.bound_margin)
+    bound, info = estimate_bound(seq, first_pose, frames, margin=config.bound_margin, gap_seconds=config.tracking.gap_seconds)
     return bound, {"source": "odometry pre-pass", **info}
 
 
