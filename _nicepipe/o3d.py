@@ -7,9 +7,11 @@ When it is missing we preload the copy shipped by the ``libusb-package`` wheel, 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import functools
+from collections.abc import Iterator
 from types import ModuleType
 
 
@@ -29,3 +31,19 @@ def open3d() -> ModuleType:
         import open3d as o3d
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     return o3d
+
+
+@contextlib.contextmanager
+def single_threaded() -> Iterator[ModuleType]:
+    """Open3D limited to one thread for the duration: its RGB-D odometry and ICP sum their normal
+    equations in TBB reductions whose order depends on the scheduling, so two runs on the same
+    frames differed by up to 6e-16 (15 runs, all different), and relocalisation after a frame loss
+    turns such differences into different poses. On one thread the sums, and so the results, are
+    the same every time."""
+    o3d = open3d()
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield o3d
+    finally:
+        o3d.utility.set_max_threads(previous)

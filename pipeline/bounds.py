@@ -92,9 +92,9 @@ def estimate_bound(
     centres = np.asarray(centres)
     lo = np.minimum(np.percentile(pts, 0.5, axis=0), centres.min(axis=0)) - margin
     hi = np.maximum(np.percentile(pts, 99.5, axis=0), centres.max(axis=0)) + margin
-    # Open3D's odometry sums over OpenMP threads in no fixed order (two runs differed by 4e-16 m),
-    # and ICP from a start that differs converges to within 1e-6 m of itself: widening the bound
-    # outwards to whole centimetres keeps the grid, and so lockstep runs, bit for bit the same.
+    # Widened outwards to whole centimetres: last-bit differences in the poses (another BLAS or
+    # CPU; ICP from starts that differ converges to within 1e-6 m) leave the grid, and so a
+    # lockstep run, unchanged.
     lo = np.floor(lo / BOUND_QUANTUM) * BOUND_QUANTUM
     hi = np.ceil(hi / BOUND_QUANTUM) * BOUND_QUANTUM
     if failures:

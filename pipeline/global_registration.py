@@ -9,7 +9,7 @@ degrees). Global registration proposes poses from local geometry instead, wherev
 
 Open3D computes the normals and FPFH descriptors (per point, so the same on every run). The
 matching and the RANSAC loop are nicepipe's, in numpy with their own fixed seed: Open3D's
-``registration_ransac_based_on_feature_matching`` draws its samples on OpenMP threads, and lockstep
+``registration_ransac_based_on_feature_matching`` draws its samples on TBB threads, and lockstep
 mode needs the same pose from the same frames every time.
 """
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nicepipe.o3d import open3d
+from nicepipe.o3d import open3d, single_threaded
 from nicepipe.pipeline.camera import Camera
 
 
@@ -35,8 +35,8 @@ class RGBDOdometry:
 
     def relative(self, source, target) -> np.ndarray | None:  # noqa: ANN001 - open3d RGBDImages
         """(4, 4) transform of points of ``source``'s camera into ``target``'s camera, or None."""
-        o3d = self.o3d
-        ok, trans, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
-            source, target, self.intrinsic, np.eye(4), o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), self.option
-        )
+        with single_threaded() as o3d:  # bit-for-bit the same motion on every run
+            ok, trans, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
+                source, target, self.intrinsic, np.eye(4), o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), self.option
+            )
         return np.asarray(trans, dtype=np.float64) if ok else None

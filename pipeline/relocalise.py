@@ -9,7 +9,7 @@ map's own frame, which is what the neural tracking then refines. Never sees grou
 
 Open3D downsamples the clouds and estimates the target normals; the Gauss-Newton steps are
 nicepipe's own (scipy KD-tree, numpy sums), because Open3D's ``registration_icp`` sums its normal
-equations over OpenMP threads in no fixed order: two runs differed in the last bits, which would
+equations in TBB reductions in no fixed order: two runs differed in the last bits, which would
 break lockstep mode's bit-for-bit reproducibility. Measured on the synthetic 8-frame gap with
 ground-truth keyframes: 12.0 cm from the last pose -> 0.03 cm.
 """

@@ -147,14 +147,14 @@ def evaluate_trajectory(
 def icp_alignment(rec_points: np.ndarray, gt_points: np.ndarray, max_distance: float = 0.1) -> np.ndarray:
     """Rigid 4x4 that moves the reconstruction onto the ground truth by point-to-point ICP
     (Open3D), from the identity, as NICE-SLAM's evaluation does before the 3D metrics."""
-    from nicepipe.o3d import open3d
+    from nicepipe.o3d import single_threaded
 
-    o3d = open3d()
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(rec_points, dtype=np.float64)))
-    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(gt_points, dtype=np.float64)))
-    result = o3d.pipelines.registration.registration_icp(
-        src, dst, max_distance, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPoint()
-    )
+    with single_threaded() as o3d:  # the same alignment, and so the same metrics, on every run
+        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(rec_points, dtype=np.float64)))
+        dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(gt_points, dtype=np.float64)))
+        result = o3d.pipelines.registration.registration_icp(
+            src, dst, max_distance, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPoint()
+        )
     return np.asarray(result.transformation)
 
 
