@@ -45,9 +45,12 @@ def estimate_bound(
     points_per_frame: int = 4000,
     gap_seconds: float | None = None,
     min_fitness: float = 0.3,
+    max_contradiction: float = 0.05,
 ) -> tuple[np.ndarray, dict]:
     """(2, 3) bound [min, max] and a small report (frames used, odometry failures, frames placed
-    by relocalisation after a gap longer than ``gap_seconds``; None: no gap handling)."""
+    by relocalisation after a gap longer than ``gap_seconds``; None: no gap handling). The
+    relocalised pose is taken on the terms tracking takes it (``tracking.gap_min_fitness`` and
+    ``gap_max_contradiction``), else odometry's."""
     cam = seq.camera
     odometry = RGBDOdometry(cam, depth_max)
     frames = list(frames)
@@ -69,7 +72,8 @@ def estimate_bound(
         found = None
         if prev is not None and i in after_gap:
             found = relocalise(cam, depth, prev[0], visited, depth_max=depth_max)
-            found = found if found is not None and found.fitness >= min_fitness else None
+            accept = found is not None and found.fitness >= min_fitness and found.contradiction <= max_contradiction
+            found = found if accept else None
         if found is not None:
             pose = found.c2w
             relocalised += 1

@@ -89,6 +89,10 @@ class TrackingConfig:
     gap_min_fitness: float = 0.3
     """the ICP pose is used only when at least this fraction of the frame's points found a
     keyframe point within 5 cm; else tracking starts from the last pose"""
+    gap_max_contradiction: float = 0.05
+    """... and when its two-way contradiction (``relocalise.two_way_contradiction``: points seen
+    in front of the other side's depth) is at most this; right poses read 0.004-0.014 on 12
+    synthetic gaps"""
     gap_iters_factor: float = 5.0
     """iteration multiplier for the frame after a frame loss (and for a retry after a failure)"""
     gap_lr_factor: float = 3.0

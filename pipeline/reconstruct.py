@@ -83,7 +83,11 @@ def resolve_bound(config: RunConfig, seq: Sequence, frames: list[int], first_pos
         return np.asarray(config.bound, dtype=np.float64), {"source": "config"}
     from nicepipe.pipeline.bounds import estimate_bound
 
-    bound, info = estimate_bound(seq, first_pose, frames, margin=config.bound_margin, gap_seconds=config.tracking.gap_seconds)
+    gaps = config.tracking
+    bound, info = estimate_bound(
+        seq, first_pose, frames, margin=config.bound_margin, gap_seconds=gaps.gap_seconds,
+        min_fitness=gaps.gap_min_fitness, max_contradiction=gaps.gap_max_contradiction,
+    )
     return bound, {"source": "odometry pre-pass", **info}
 
 

@@ -16,7 +16,7 @@ ground-truth keyframes: 12.0 cm from the last pose -> 0.03 cm.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -30,21 +30,26 @@ from nicepipe.pipeline.global_registration import register
 SCALES = ((0.08, 0.30), (0.04, 0.12), (0.02, 0.05))
 ICP_ITERATIONS = 30
 CONVERGED = 1e-6  # step length (metres + radians) below which the iterations stop
-CONTRADICTION_MARGIN = 0.10  # metres in front of the observed depth that a keyframe point must be to contradict a pose
+CONTRADICTION_MARGIN = 0.10  # metres in front of the observed depth that a point must be to contradict a pose
 # A contradiction is harder evidence than a missing match: on 8 synthetic gaps (ground-truth
 # keyframes) right poses contradicted 0.3-0.9 % of the points they see, the wrong ones 6-23 %, while
 # a wrong pose's inlier fraction was up to 0.35 above the right one's (a box room turned by 90 degrees).
 CONTRADICTION_WEIGHT = 10.0
+# Both ways (see :func:`two_way_contradiction`): on 12 synthetic gaps with ground-truth keyframes the
+# right poses read 0.4-1.4 %; a wrong pose that sees almost none of the keyframe points can still
+# put its own points where a keyframe saw free space (room 13: 0.2 % one way, 15.8 % the other).
 
 
 @dataclass(frozen=True)
 class Relocalisation:
     """The ICP result: the camera's c2w pose, the fraction of the frame's points (finest scale)
-    with a keyframe point within the last correspondence distance, and their RMSE in metres."""
+    with a keyframe point within the last correspondence distance, their RMSE in metres, and
+    the pose's :func:`two_way_contradiction` (set by :func:`relocalise`)."""
 
     c2w: np.ndarray
     fitness: float
     rmse: float
+    contradiction: float = 0.0
 
 
 def relocalise(
@@ -59,9 +64,8 @@ def relocalise(
     """Pose of a camera with ``depth`` (H, W) registered to ``keyframes`` [(depth (H, W), c2w
     (4, 4)), ...] by ICP from ``start`` (4, 4) c2w and, with ``global_search``, from each pose
     :func:`~nicepipe.pipeline.global_registration.register` proposes; of those the one with the
-    largest inlier fraction less ``CONTRADICTION_WEIGHT`` times the fraction of keyframe points it
-    puts in front of the frame's depth (:func:`contradiction`). None when either side has no valid
-    depth."""
+    largest inlier fraction less ``CONTRADICTION_WEIGHT`` times its :func:`two_way_contradiction`.
+    None when either side has no valid depth."""
 
     def valid(d: np.ndarray) -> np.ndarray:
         d = np.nan_to_num(np.asarray(d, dtype=np.float64), nan=0.0)
@@ -69,7 +73,8 @@ def relocalise(
 
     source_points = backproject(camera, valid(depth))
     target_points = [backproject(camera, valid(d), np.asarray(c2w, dtype=np.float64)) for d, c2w in keyframes]
-    viewpoints = np.array([np.asarray(c2w, dtype=np.float64)[:3, 3] for (d, c2w), p in zip(keyframes, target_points) if len(p)])
+    seen = [(valid(d), np.asarray(c2w, dtype=np.float64)) for (d, c2w), p in zip(keyframes, target_points) if len(p)]
+    viewpoints = np.array([c2w[:3, 3] for _, c2w in seen])
     target_points = [p for p in target_points if len(p)]
     if len(source_points) == 0 or not target_points:
         return None
@@ -85,7 +90,8 @@ def relocalise(
         found = _icp_coarse_to_fine(source_full, target_full, begin)
         if found is None:
             continue
-        score = found.fitness - CONTRADICTION_WEIGHT * contradiction(camera, valid(depth), target_all, found.c2w)
+        found = replace(found, contradiction=two_way_contradiction(camera, valid(depth), source_points, found.c2w, target_all, seen))
+        score = found.fitness - CONTRADICTION_WEIGHT * found.contradiction
         if best is None or score > best[0]:
             best = (score, found)
     return None if best is None else best[1]
@@ -104,6 +110,24 @@ def _icp_coarse_to_fine(source_full, target_full, start: np.ndarray) -> Relocali
     if fitness is None:
         return None
     return Relocalisation(pose, fitness, rmse)
+
+
+def two_way_contradiction(
+    camera: Camera,
+    depth: np.ndarray,
+    camera_points: np.ndarray,
+    c2w: np.ndarray,
+    keyframe_points: np.ndarray,
+    keyframes: list[tuple[np.ndarray, np.ndarray]],
+) -> float:
+    """How much a pose ``c2w`` of the frame (``depth``, its back-projected ``camera_points``)
+    contradicts the keyframes [(depth, c2w), ...] (their world points ``keyframe_points``): the
+    :func:`contradiction` of the keyframe points in the frame, plus the largest over the
+    keyframes of the frame's points in that keyframe. One way alone misses a wrong pose that
+    looks away from what the keyframes saw but puts its points into space they saw empty."""
+    world = camera_points @ c2w[:3, :3].T + c2w[:3, 3]
+    backward = max(contradiction(camera, d, world, pose) for d, pose in keyframes)
+    return contradiction(camera, depth, keyframe_points, c2w) + backward
 
 
 def contradiction(camera: Camera, depth: np.ndarray, world_points: np.ndarray, c2w: np.ndarray, margin: float = CONTRADICTION_MARGIN) -> float:

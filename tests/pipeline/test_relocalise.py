@@ -8,7 +8,8 @@ import pytest
 from nicepipe.datasets.synthetic import make_sequence
 from nicepipe.pipeline import poses
 from nicepipe.pipeline.camera import Camera, backproject
-from nicepipe.pipeline.relocalise import contradiction, point_to_plane_icp, relocalise
+from nicepipe.pipeline.config import TrackingConfig
+from nicepipe.pipeline.relocalise import contradiction, point_to_plane_icp, relocalise, two_way_contradiction
 
 CAM = Camera(160, 120, 80.0, 80.0, 79.5, 59.5)
 
@@ -94,6 +95,19 @@ def test_contradiction_is_small_at_the_true_pose_and_large_at_a_wrong_one():
     assert contradiction(CAM, depth, world, truth) < 0.02
     assert contradiction(CAM, depth, world, wrong) > 0.05
     assert contradiction(CAM, np.zeros_like(depth), world, truth) == 0.0
+
+
+def test_a_wrong_pose_that_sees_little_of_the_keyframes_is_contradicted_the_other_way():
+    """Room 13: no candidate is right; the best lands 1.3 m off with 0.63 inlier fraction and looks
+    past the keyframe points (0.2 % of those it sees contradict it), but its own points lie where
+    the keyframes saw free space (16 % of those in the first keyframe). Tracking rejects it."""
+    views, depth, truth = _gap(13)
+    found = relocalise(CAM, depth, views[-1][1], views)
+    assert found is not None and _error_cm(found.c2w, truth) > 50
+    world = np.concatenate([backproject(CAM, d, c2w) for d, c2w in views])
+    assert contradiction(CAM, depth, world, found.c2w) < 0.01
+    assert found.contradiction > TrackingConfig().gap_max_contradiction
+    assert two_way_contradiction(CAM, depth, backproject(CAM, depth), truth, world, views) < 0.02
 
 
 def test_relocalise_without_depth_gives_none():
