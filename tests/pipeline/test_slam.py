@@ -197,7 +197,8 @@ def test_frame_loss_is_detected_and_tracking_recovers(tmp_path, room):
     frames (from the last pose and from the global registration's proposals), is tracked with
     ``gap_iters_factor`` times the iterations and then mapped with ``first_iters`` as a keyframe,
     and the frames after it are as accurate as those before. Measured on 1 thread (as here), ATE
-    room 3 / 5 / 6: 0.66 / 0.63 / 1.18 cm; with ICP from the last pose only and the usual mapping
+    room 3 / 5 / 6: 0.76 / 1.59 / 1.13 cm (session 24; session 22's code 0.66 / 0.63 / 1.18, before
+    the bound pre-pass relocalised and odometry ran on one thread); with ICP from the last pose only and the usual mapping
     (before session 22) 1.45 / 48.3 / 31.0 cm, with the global proposals but the usual mapping
     1.45 / 14.8 / 2.54; from the last pose without ICP (``tracking.gap_start=last``, session 3)
     room 3 lost track: ATE 75 cm."""
