@@ -93,6 +93,13 @@ class TrackingConfig:
     """... and when its two-way contradiction (``relocalise.two_way_contradiction``: points seen
     in front of the other side's depth) is at most this; right poses read 0.004-0.014 on 12
     synthetic gaps"""
+    gap_refine_icp: bool = False
+    """refine an accepted ICP pose after a frame loss with the rendering loss (``gap_iters_factor``
+    times the iterations); False: keep it, and map the frame from it. Most of what that frame sees
+    the map has not seen yet, where occupancy is the coarse prior's guess, and the rendering loss
+    pulled the pose away from the ICP one: on synthetic Co-Fusion room 5 with frames 16-59 dropped
+    (shipped decoders) the frame after the gap ended 4.9 cm off when refined and 0.8 cm off when
+    kept; with the orthogonal-coarse decoder 48 and 0.5 cm (README, "Status of the SLAM stage")"""
     gap_iters_factor: float = 5.0
     """iteration multiplier for the frame after a frame loss (and for a retry after a failure)"""
     gap_lr_factor: float = 3.0

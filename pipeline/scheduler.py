@@ -169,7 +169,10 @@ class Scheduler:
         after_gap = j >= 2 and self._dt(j - 1) > cfg.gap_seconds
         predicted = prev if (gap or after_gap or not cfg.constant_velocity) else poses.constant_velocity(prev, prev2)
         if gap:
-            predicted, start = self._after_gap(j, frame, prev)
+            predicted, start, relocalised = self._after_gap(j, frame, prev)
+            if relocalised and not cfg.gap_refine_icp:
+                rec.warnings.append(f"frame {j}: {dt:.2f} s since the previous frame, pose from {start}, not refined by tracking")
+                return predicted
             rec.warnings.append(f"frame {j}: {dt:.2f} s since the previous frame, tracking from {start}")
         if frame.valid_fraction < cfg.min_valid_depth:
             rec.warnings.append(f"frame {j}: only {frame.valid_fraction:.1%} valid depth, pose predicted, not tracked")
@@ -219,13 +222,14 @@ class Scheduler:
         """Seconds between frame j - 1 and frame j of the run."""
         return float(self.seq.timestamps[self.frames[j]] - self.seq.timestamps[self.frames[j - 1]])
 
-    def _after_gap(self, j: int, frame: FrameTensors, prev: np.ndarray) -> tuple[np.ndarray, str]:
-        """The starting pose after a frame loss (``tracking.gap_start``) and its description."""
+    def _after_gap(self, j: int, frame: FrameTensors, prev: np.ndarray) -> tuple[np.ndarray, str, bool]:
+        """The starting pose after a frame loss (``tracking.gap_start``), its description, and
+        whether it is an accepted relocalisation (ICP against the keyframes)."""
         cfg = self.config.tracking
         if cfg.gap_start == "odometry":
             moved = self._odometry(j)
             if moved is not None:
-                return poses.orthonormalize(prev @ moved), "RGB-D odometry from the previous frame"
+                return poses.orthonormalize(prev @ moved), "RGB-D odometry from the previous frame", False
         elif cfg.gap_start == "icp":
             from nicepipe.pipeline.relocalise import relocalise
 
@@ -237,14 +241,14 @@ class Scheduler:
                 return poses.orthonormalize(found.c2w), (
                     f"ICP against {len(keyframes)} earlier frames (fitness {found.fitness:.2f}, rmse {100 * found.rmse:.1f} cm, "
                     f"contradiction {found.contradiction:.3f})"
-                )
+                ), True
             if found is not None:
                 why = "too little overlap" if found.fitness < cfg.gap_min_fitness else "contradicts the keyframes"
                 return prev, (
                     f"the last pose (ICP against the keyframes rejected, {why}: fitness {found.fitness:.2f}, "
                     f"contradiction {found.contradiction:.3f})"
-                )
-        return prev, "the last pose"
+                ), False
+        return prev, "the last pose", False
 
     def _odometry(self, j: int) -> np.ndarray | None:
         """Camera j's pose relative to camera j - 1 by RGB-D odometry (None when it fails)."""

@@ -190,28 +190,34 @@ def test_camera_moving_toward_the_scene_keeps_track(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("test_frame_loss_is_detected_and_tracking_recovers")  # no module fixture to share: may run beside the others
-@pytest.mark.parametrize("room", [3, 5, 6])
-def test_frame_loss_is_detected_and_tracking_recovers(tmp_path, room):
+@pytest.mark.parametrize(("room", "refine"), [(3, False), (5, False), (6, False), (3, True)])
+def test_frame_loss_is_detected_and_tracking_recovers(tmp_path, room, refine):
     """Frames 16-59 dropped (1.5 s; the camera moves 47-70 cm and turns 26-53 degrees in the gap):
-    the gap is logged on the first frame after it, which starts from ICP against the earlier
-    frames (from the last pose and from the global registration's proposals), is tracked with
-    ``gap_iters_factor`` times the iterations and then mapped with ``first_iters`` as a keyframe,
-    and the frames after it are as accurate as those before. Measured on 1 thread (as here), ATE
-    room 3 / 5 / 6: 0.76 / 1.59 / 1.13 cm (session 24; session 22's code 0.66 / 0.63 / 1.18, before
-    the bound pre-pass relocalised and odometry ran on one thread); with ICP from the last pose only and the usual mapping
-    (before session 22) 1.45 / 48.3 / 31.0 cm, with the global proposals but the usual mapping
-    1.45 / 14.8 / 2.54; from the last pose without ICP (``tracking.gap_start=last``, session 3)
-    room 3 lost track: ATE 75 cm."""
+    the gap is logged on the first frame after it, whose pose is ICP's against the earlier frames
+    (from the last pose and from the global registration's proposals; with
+    ``tracking.gap_refine_icp`` then tracked with ``gap_iters_factor`` times the iterations), and
+    which is then mapped with ``first_iters`` as a keyframe; the frames after it are as accurate as
+    those before. Measured on 1 thread (as here), ATE room 3 / 5 / 6: 0.71 / 0.61 / 1.20 cm; with
+    the ICP pose refined 0.76 / 1.59 / 1.13 (session 24), and with session 22's code (no
+    relocalisation in the bound pre-pass, odometry on two threads) 0.66 / 0.63 / 1.18; with ICP
+    from the last pose only and the usual mapping (before session 22) 1.45 / 48.3 / 31.0 cm, with
+    the global proposals but the usual mapping 1.45 / 14.8 / 2.54; from the last pose without ICP
+    (``tracking.gap_start=last``, session 3) room 3 lost track: ATE 75 cm."""
     seq_path = make_sequence(tmp_path, "room", 72, layout="cofusion", seed=room, drop=(16, 60))
     run = tmp_path / "run"
-    run_slam(seq_path, run)
+    run_slam(seq_path, run, f"tracking.gap_refine_icp={str(refine).lower()}")
     rows = log_rows(run)
     assert len(rows) == 28
     gap = [r for r in rows if any("since the previous frame" in w for w in r["warnings"])]
     assert [r["frame"] for r in gap] == [16]
-    assert any("tracking from ICP" in w for w in gap[0]["warnings"]), gap[0]["warnings"]
     cfg = load_run_config("cofusion", "room", preset="test").tracking
-    assert rows[16]["iters"] == round(cfg.iters * cfg.gap_iters_factor) and rows[17]["iters"] == cfg.iters
+    if refine:
+        assert any("tracking from ICP" in w for w in gap[0]["warnings"]), gap[0]["warnings"]
+        assert rows[16]["tracked"] and rows[16]["iters"] == round(cfg.iters * cfg.gap_iters_factor)
+    else:
+        assert any("pose from ICP" in w and "not refined" in w for w in gap[0]["warnings"]), gap[0]["warnings"]
+        assert not rows[16]["tracked"] and rows[16]["iters"] == 0
+    assert rows[17]["tracked"] and rows[17]["iters"] == cfg.iters
     assert rows[16]["mapped"] and rows[16]["keyframe"]
     ate, errors = ate_cm(run, seq_path)
     assert len(errors) == 28 and np.isfinite(errors).all()
