@@ -12,7 +12,7 @@ orthogonality (an orthogonal start alone ends at 0.894, penalty 0.034); this ter
 ``weight * sum over hidden layers of mean((W Wᵀ / mean(diag(W Wᵀ)) - I)²)``, zero for rows that
 are orthogonal and of one length, whatever that length, so it constrains the conditioning and
 leaves the scale to the data. Added after the balance term to the encoder and grid-fitting
-phases' losses of the coarse level (``pretrain --recipe orthogonal-coarse``): run seeds 0 / 1 / 2
+phases' losses of the coarse level (the default recipe's since session 24): run seeds 0 / 1 / 2
 give 0.9069 / 0.9086 / 0.9071 on ``decoders eval``'s rooms, above the protocol's random baseline
 (0.9050) and balanced-coarse alone (0.8979 / 0.8983 / 0.8952).
 """

@@ -133,6 +133,12 @@ def sparse_levels() -> dict[str, LevelSettings]:
     }
 
 
+def plain_coarse_level() -> LevelSettings:
+    """The coarse level without regularisers (the sparse recipe's; the default until session 21),
+    which ``--recipe fast-coarse`` and ``--recipe balanced-coarse`` add their phase or term to."""
+    return sparse_levels()["coarse"]
+
+
 def held_out_levels() -> dict[str, LevelSettings]:
     """The default recipe (the shipped weights): mid and fine crops carry 200k fitted points (the
     density of ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from,
@@ -142,18 +148,24 @@ def held_out_levels() -> dict[str, LevelSettings]:
     the two are level over rooms 0-7 (mean ATE 0.76 cm static for both, README). Fine crops with
     the protocol's point density (50k or 25k fitted points) meet the fine ``decoders eval`` targets
     but map worse in SLAM (docs/DECODER_PRIOR_LOG.md, session 8), so the fine crops stay at 200k.
-    6 of 8 ``decoders eval`` targets (sparse: 3).
 
-    The coarse level is the plain one: no trained coarse decoder without regularisers fitted a
-    fresh grid faster than a random one (evolution strategies, :func:`fast_coarse_levels`, reach
-    about the random decoders' average). The decoder of :func:`orthogonal_coarse_levels` does, and
-    maps level with it on rooms 0-7, but loses track in the frame-loss test
-    (docs/DECODER_PRIOR_LOG.md, session 21), so it is not the default."""
+    The coarse level is the plain one with the feature-space balance term
+    (:mod:`~nicepipe.decoder_pretrain.balance`) and the orthogonality term
+    (:mod:`~nicepipe.decoder_pretrain.orthogonality`) since session 24 (made in session 21,
+    reverted there when it lost track in the frame-loss test; that was the rendering loss
+    refining the relocalised pose, which no longer happens, session 24): without them no trained
+    coarse decoder fitted a fresh grid faster than a random one (evolution strategies,
+    :func:`fast_coarse_levels`, reach about the random decoders' average); with them run seeds
+    0 / 1 / 2 reach 0.9069 / 0.9086 / 0.9071 in ``decoders eval``'s 200 steps against the random
+    baseline's 0.9050, and SLAM is level with the plain level's decoder (rooms 0-7 x run seeds
+    0-2, static and with a moving object; frame-loss rooms 3-11 x run seeds 0-2;
+    docs/DECODER_PRIOR_LOG.md, sessions 21 and 24). 7 of 8
+    ``decoders eval`` targets (sparse: 3)."""
     levels = sparse_levels()
     dense = {"region_points": 200_000, "held_out_points": 100_000}
     mid, fine = levels["middle"], levels["fine"]
     return {
-        "coarse": levels["coarse"],
+        "coarse": replace(plain_coarse_level(), balance=BalanceSettings(), orthogonality=OrthogonalitySettings()),
         "middle": replace(mid, fit=replace(mid.fit, steps=12_000, grid_life=200, **dense)),
         "fine": replace(fine, fit=replace(fine.fit, steps=6000, mid_warmup=200, decoder_lr=1e-2, fresh_fine_optimizer=False, **dense)),
     }
@@ -176,41 +188,27 @@ COARSE_SPEED_UPDATES = 100
 
 
 def fast_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the fitting-speed phase after
-    the coarse level's grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
+    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the plain coarse level
+    (:func:`plain_coarse_level`) and the fitting-speed phase after its grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
     enough). Measured on an AMD EPYC (AVX2), 2 threads: 100 updates (12.3 min; the coarse level
     13.9 min instead of 1.7) lift the coarse 200-step IoU on ``decoders eval``'s rooms from 0.8779
     (the same run without them) to 0.9016, still below the random baseline's 0.9050, and would put
     ``pretrain --level all`` at 59 min there (the issue allows 60), so it is not the default
     (README, "Status of the decoder prior")."""
-    levels = held_out_levels()
-    return {**levels, "coarse": replace(levels["coarse"], speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
+    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
 
 
 def balanced_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the feature-space balance
-    regulariser on the coarse decoder in its encoder and grid-fitting phases (mid and fine
-    identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
-    says why, docs/DECODER_PRIOR_LOG.md what it measured)."""
-    levels = held_out_levels()
-    return {**levels, "coarse": replace(levels["coarse"], balance=BalanceSettings())}
-
-
-def orthogonal_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe orthogonal-coarse``: :func:`balanced_coarse_levels` with the orthogonality
-    regulariser on the coarse decoder's hidden layers as well (mid and fine identical, so
-    ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.orthogonality` says why).
-    The first trained coarse decoders faster than random ones: run seeds 0 / 1 / 2 reach 0.9069 /
-    0.9086 / 0.9071 in ``decoders eval``'s 200 steps against the random baseline's 0.9050. With
-    the shipped mid and fine decoders SLAM is level on rooms 0-7 (x run seeds 0-2, static and with
-    a moving object), but the frame-loss test's room loses track (ATE 75.6 cm instead of 1.49;
-    docs/DECODER_PRIOR_LOG.md, session 21), so it is not the default."""
-    levels = balanced_coarse_levels()
-    return {**levels, "coarse": replace(levels["coarse"], orthogonality=OrthogonalitySettings())}
+    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the plain coarse level and
+    the feature-space balance regulariser alone in its encoder and grid-fitting phases (mid and
+    fine identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
+    says why, docs/DECODER_PRIOR_LOG.md what it measured): the default's coarse level without the
+    orthogonality term (session 16's recipe)."""
+    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), balance=BalanceSettings())}
 
 
 RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels, "fast-coarse": fast_coarse_levels,
-           "balanced-coarse": balanced_coarse_levels, "orthogonal-coarse": orthogonal_coarse_levels}
+           "balanced-coarse": balanced_coarse_levels}
 """``nicepipe pretrain --recipe``: named level settings (the first is the default)."""
 
 

@@ -98,8 +98,9 @@ class TrackingConfig:
     times the iterations); False: keep it, and map the frame from it. Most of what that frame sees
     the map has not seen yet, where occupancy is the coarse prior's guess, and the rendering loss
     pulled the pose away from the ICP one: on synthetic Co-Fusion room 5 with frames 16-59 dropped
-    (shipped decoders) the frame after the gap ended 4.9 cm off when refined and 0.8 cm off when
-    kept; with the orthogonal-coarse decoder 48 and 0.5 cm (README, "Status of the SLAM stage")"""
+    (session 7's decoders) the frame after the gap ended 4.9 cm off when refined and 0.8 cm off
+    when kept; with the coarse decoder shipped since session 24 48 and 0.5 cm (README, "Status of
+    the SLAM stage")"""
     gap_iters_factor: float = 5.0
     """iteration multiplier for the frame after a frame loss (and for a retry after a failure)"""
     gap_lr_factor: float = 3.0

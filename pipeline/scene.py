@@ -65,9 +65,10 @@ class SceneConfig:
     decoder reads this logit (as ``free_space_init`` does for the mid grid); None: the paper's
     N(0, 0.01²) start as it is. Tracking renders coarse occupancy wherever the map has seen
     nothing, so what a coarse decoder happens to read from the unfitted start is what the camera
-    sees after a frame gap: the shipped coarse decoder reads logit -0.10 (27 % occupied), one
-    trained with ``--recipe orthogonal-coarse`` -0.017 (46 %), and lost track after a gap on a
-    synthetic room; at -0.5 (free) both map worse (docs/DECODER_PRIOR_LOG.md, session 22)."""
+    sees after a frame gap: session 7's coarse decoder reads logit -0.10 (27 % occupied), the
+    one shipped since session 24 (balance and orthogonality terms) -0.017 (46 %); at -0.5 (free)
+    both map worse (docs/DECODER_PRIOR_LOG.md, session 22). Its loss of track after a gap came
+    from refining the relocalised pose, which tracking no longer does (``tracking.gap_refine_icp``)."""
     hidden_size: int = 32
     """Decoder hidden width."""
     n_blocks: int = 5

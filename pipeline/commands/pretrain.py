@@ -32,13 +32,13 @@ def default_out_dir(workspace: Path) -> Path:
 @click.option("--resume", is_flag=True, help="Continue from the last checkpoint of each level.")
 @click.option("--rooms", type=int, default=None, help="Procedural rooms in the training pool (default 32).")
 @click.option("--threads", type=int, default=None, help="torch CPU threads (default: min(2, CPU count)).")
-@click.option("--recipe", type=click.Choice(["held-out", "sparse", "mixed-fine", "fast-coarse", "balanced-coarse", "orthogonal-coarse"]), default="held-out", show_default=True,
-              help="Level settings: held-out points for the decoder (the shipped weights); the sparse crops "
+@click.option("--recipe", type=click.Choice(["held-out", "sparse", "mixed-fine", "fast-coarse", "balanced-coarse"]), default="held-out", show_default=True,
+              help="Level settings: held-out points for the mid and fine decoders and the balance and "
+                   "orthogonality regularisers on the coarse one (the shipped weights); the sparse crops "
                    "of the weights shipped until session 7 (a worse prior by `decoders eval`); held-out with fine "
                    "crops of 50k and 200k points in turn (meets the fine eval targets, maps worse with moving objects); "
-                   "or held-out with a fitting-speed phase (evolution strategies; about 12 more minutes on a 2-core "
-                   "CPU) or the feature-space balance regulariser on the coarse decoder, or that and an orthogonality "
-                   "regulariser (a coarse prior faster than random decoders; loses track after a frame gap) (README).")
+                   "or held-out with the plain coarse level plus a fitting-speed phase (evolution strategies; about 12 "
+                   "more minutes on a 2-core CPU) or plus the balance regulariser alone (README).")
 @click.pass_obj
 def pretrain(obj, level, iters, out, seed, resume, rooms, threads, recipe) -> None:  # noqa: ANN001
     """Pretrain the coarse, mid and fine occupancy decoders (ConvONet on procedural rooms)."""

@@ -11,7 +11,7 @@ import torch
 
 from nicepipe.decoder_pretrain.balance import BalanceSettings, balance_penalty, occupied_fraction
 from nicepipe.decoder_pretrain.record import settings_key
-from nicepipe.decoder_pretrain.train import RECIPES, held_out_levels
+from nicepipe.decoder_pretrain.train import RECIPES, held_out_levels, plain_coarse_level
 from nicepipe.pipeline.decoders import OccupancyDecoder
 
 
@@ -61,14 +61,16 @@ def test_same_generator_same_penalty_and_bad_settings_are_refused():
             BalanceSettings(**bad)
 
 
-def test_only_the_balanced_recipes_coarse_levels_have_it_and_the_default_key_is_unchanged():
-    """balanced-coarse, and orthogonal-coarse, which adds a term to it (test_orthogonality.py)."""
+def test_the_balanced_and_default_recipes_coarse_levels_have_it_and_the_plain_key_is_unchanged():
+    """balanced-coarse: the plain coarse level and the balance term; the default (and mixed-fine,
+    which shares its coarse level) adds the orthogonality term as well (test_orthogonality.py)."""
     balanced, default = RECIPES["balanced-coarse"](), held_out_levels()
     assert balanced["coarse"].balance == BalanceSettings()
     assert balanced["middle"] == default["middle"] and balanced["fine"] == default["fine"]  # --level coarse alone is enough
-    assert replace(balanced["coarse"], balance=None) == default["coarse"]
-    with_it = {"balanced-coarse", "orthogonal-coarse"}
+    assert replace(balanced["coarse"], balance=None) == plain_coarse_level()
+    assert default["coarse"].balance == BalanceSettings()
+    with_it = {"held-out", "mixed-fine", "balanced-coarse"}
     assert all((v.balance is not None) == (name in with_it and level == "coarse")
                for name, make in RECIPES.items() for level, v in make().items())
-    # the field is key-optional: the shipped weights' config keys do not name it
-    assert "balance" not in settings_key(default["coarse"]) and "balance" in settings_key(balanced["coarse"])
+    # the field is key-optional: the keys of weights made without it (plain coarse levels) do not name it
+    assert "balance" not in settings_key(plain_coarse_level()) and "balance" in settings_key(balanced["coarse"])

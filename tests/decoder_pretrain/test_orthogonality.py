@@ -11,7 +11,7 @@ import torch
 from nicepipe.decoder_pretrain.balance import BalanceSettings
 from nicepipe.decoder_pretrain.orthogonality import OrthogonalitySettings, hidden_weights, orthogonality_penalty
 from nicepipe.decoder_pretrain.record import settings_key
-from nicepipe.decoder_pretrain.train import RECIPES, held_out_levels
+from nicepipe.decoder_pretrain.train import RECIPES, held_out_levels, plain_coarse_level
 from nicepipe.pipeline.decoders import OccupancyDecoder
 
 
@@ -54,13 +54,12 @@ def test_bad_settings_are_refused():
         OrthogonalitySettings(weight=-1.0)
 
 
-def test_only_the_orthogonal_coarse_recipes_coarse_level_has_it_and_the_default_key_is_unchanged():
-    ortho, balanced, default = RECIPES["orthogonal-coarse"](), RECIPES["balanced-coarse"](), held_out_levels()
-    assert ortho["coarse"] == replace(balanced["coarse"], orthogonality=OrthogonalitySettings())
-    assert ortho["coarse"].balance == BalanceSettings()
-    assert ortho["middle"] == default["middle"] and ortho["fine"] == default["fine"]  # --level coarse alone is enough
-    with_it = {"orthogonal-coarse"}
+def test_the_default_coarse_level_has_it_on_top_of_balanced_coarse_and_no_other_level_does():
+    balanced, default = RECIPES["balanced-coarse"](), held_out_levels()
+    assert default["coarse"] == replace(balanced["coarse"], orthogonality=OrthogonalitySettings())
+    assert default["coarse"].balance == BalanceSettings()
+    with_it = {"held-out", "mixed-fine"}
     assert all((v.orthogonality is not None) == (name in with_it and level == "coarse")
                for name, make in RECIPES.items() for level, v in make().items())
-    # the field is key-optional: weights made without it (the shipped ones) keep their config keys
-    assert "orthogonality" not in settings_key(default["coarse"]) and "orthogonality" in settings_key(ortho["coarse"])
+    # the field is key-optional: weights made before it (plain or balanced coarse levels) keep their keys
+    assert "orthogonality" not in settings_key(plain_coarse_level()) and "orthogonality" in settings_key(default["coarse"])

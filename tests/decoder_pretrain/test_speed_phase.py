@@ -11,7 +11,7 @@ import torch
 
 from nicepipe.decoder_pretrain.data import RoomPool, seeded, training_room_seeds
 from nicepipe.decoder_pretrain.speed_phase import SpeedPhase, SpeedPhaseSettings, tensor_scales
-from nicepipe.decoder_pretrain.train import TrainConfig, held_out_levels, occupancy_bce
+from nicepipe.decoder_pretrain.train import TrainConfig, held_out_levels, occupancy_bce, plain_coarse_level
 from nicepipe.pipeline.decoders import OccupancyDecoder
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -102,7 +102,7 @@ def test_only_the_fast_coarse_recipes_coarse_level_has_a_speed_phase():
     assert fast["coarse"].speed is not None and fast["coarse"].speed.iterations > 0
     default = held_out_levels()
     assert fast["middle"] == default["middle"] and fast["fine"] == default["fine"]  # --level coarse alone is enough
-    assert replace(fast["coarse"], speed=None) == default["coarse"]
+    assert replace(fast["coarse"], speed=None) == plain_coarse_level()  # the default's without its regularisers
     assert all(v.speed is None for recipe in ("held-out", "sparse", "mixed-fine") for v in RECIPES[recipe]().values())
     cut = replace(TrainConfig(), levels=fast).with_iterations(3).levels["coarse"].speed
     assert cut.iterations == 3 and cut.fit_steps == 3

@@ -410,7 +410,8 @@ def test_fine_stage_continues_the_mid_optimiser_unless_asked(pools, fresh):
     assert int(phase.slots[0].optimizer.state[mid]["step"]) == (1 if fresh else 3)
     # the sparse recipe was trained with a fresh optimiser, the held-out (default) recipe continues it
     assert RECIPES["sparse"]()["fine"].fit.fresh_fine_optimizer and not RECIPES["held-out"]()["fine"].fit.fresh_fine_optimizer
-    assert RECIPES["held-out"]()["coarse"] == RECIPES["sparse"]()["coarse"]
+    # the default coarse level is the sparse one plus its two regularisers (session 21)
+    assert replace(RECIPES["held-out"]()["coarse"], balance=None, orthogonality=None) == RECIPES["sparse"]()["coarse"]
     assert TrainConfig().levels == RECIPES["held-out"]()
 
 
@@ -494,9 +495,9 @@ def test_orthogonality_regulariser_makes_the_coarse_decoders_hidden_layers_ortho
     assert penalty[1] < 0.95 * penalty[0], penalty  # 12 Adam steps at lr 2e-3 move the weights by about 1 %
 
 
-def test_cli_pretrain_orthogonal_coarse_tiny(nicepipe, tmp_path):
+def test_cli_pretrain_default_coarse_has_both_regularisers_tiny(nicepipe, tmp_path):
     out = tmp_path / "weights"
-    r = nicepipe("pretrain", "--level", "coarse", "--iters", "2", "--rooms", "1", "--out", out, "--threads", "1", "--recipe", "orthogonal-coarse")
+    r = nicepipe("pretrain", "--level", "coarse", "--iters", "2", "--rooms", "1", "--out", out, "--threads", "1")
     assert r.exit_code == 0, r
     entry = json.loads((out / "pretrain.json").read_text())["levels"]["coarse"]
     assert entry["settings"]["orthogonality"]["weight"] > 0 and entry["settings"]["balance"]["weight"] > 0
