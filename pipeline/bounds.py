@@ -66,14 +66,13 @@ def estimate_bound(
     prev = None
     visited: list[tuple[np.ndarray, np.ndarray]] = []  # (depth, pose) of the frames placed so far
     for i in visit:
-        cur = odometry.image(seq.rgb(i), seq.depth(i))
-        depth = seq.depth(i)
-        depth = np.where(depth < depth_max, depth, 0.0)
+        raw = seq.depth(i)
+        cur = odometry.image(seq.rgb(i), raw)
+        depth = np.where(raw < depth_max, raw, 0.0)
         found = None
         if prev is not None and i in after_gap:
             found = relocalise(cam, depth, prev[0], visited, depth_max=depth_max)
-            accept = found is not None and found.fitness >= min_fitness and found.contradiction <= max_contradiction
-            found = found if accept else None
+            found = found if found is not None and found.accepted(min_fitness, max_contradiction) else None
         if found is not None:
             pose = found.c2w
             relocalised += 1

@@ -51,6 +51,11 @@ class Relocalisation:
     rmse: float
     contradiction: float = 0.0
 
+    def accepted(self, min_fitness: float, max_contradiction: float) -> bool:
+        """Whether the pose is good enough to use (``tracking.gap_min_fitness`` and
+        ``gap_max_contradiction``; the bound pre-pass uses the same terms)."""
+        return self.fitness >= min_fitness and self.contradiction <= max_contradiction
+
 
 def relocalise(
     camera: Camera,
@@ -71,7 +76,8 @@ def relocalise(
         d = np.nan_to_num(np.asarray(d, dtype=np.float64), nan=0.0)
         return np.where(d < depth_max, d, 0.0)
 
-    source_points = backproject(camera, valid(depth))
+    frame_depth = valid(depth)
+    source_points = backproject(camera, frame_depth)
     target_points = [backproject(camera, valid(d), np.asarray(c2w, dtype=np.float64)) for d, c2w in keyframes]
     seen = [(valid(d), np.asarray(c2w, dtype=np.float64)) for (d, c2w), p in zip(keyframes, target_points) if len(p)]
     viewpoints = np.array([c2w[:3, 3] for _, c2w in seen])
@@ -90,7 +96,7 @@ def relocalise(
         found = _icp_coarse_to_fine(source_full, target_full, begin)
         if found is None:
             continue
-        found = replace(found, contradiction=two_way_contradiction(camera, valid(depth), source_points, found.c2w, target_all, seen))
+        found = replace(found, contradiction=two_way_contradiction(camera, frame_depth, source_points, found.c2w, target_all, seen))
         score = found.fitness - CONTRADICTION_WEIGHT * found.contradiction
         if best is None or score > best[0]:
             best = (score, found)

@@ -237,7 +237,7 @@ class Scheduler:
             views = sorted(set(self.keyframes.indices) | {j - 1})
             keyframes = [(self.frame(k).depth.cpu().numpy(), self.poses[k]) for k in views]
             found = relocalise(self.camera, frame.depth.cpu().numpy(), prev, keyframes, global_search=cfg.gap_global)
-            if found is not None and found.fitness >= cfg.gap_min_fitness and found.contradiction <= cfg.gap_max_contradiction:
+            if found is not None and found.accepted(cfg.gap_min_fitness, cfg.gap_max_contradiction):
                 return poses.orthonormalize(found.c2w), (
                     f"ICP against {len(keyframes)} earlier frames (fitness {found.fitness:.2f}, rmse {100 * found.rmse:.1f} cm, "
                     f"contradiction {found.contradiction:.3f})"
