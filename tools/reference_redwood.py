@@ -27,6 +27,7 @@ import numpy as np
 
 from nicepipe.datasets.store import Sequence
 from nicepipe.errors import NicepipeError
+from nicepipe.o3d import single_threaded
 from nicepipe.pipeline.poses import is_valid_pose
 from nicepipe.tools.redwood_fragments import FragmentSettings, build_fragments, fragment_ranges, owner_fragment
 from nicepipe.tools.redwood_registration import RegistrationSettings, register_fragments
@@ -63,13 +64,15 @@ def run_redwood_reference(sequence_path: Path, settings: RedwoodSettings = Redwo
     ranges = fragment_ranges(n, settings.fragments)
     steps.step("sequence", f"{n} frames of {seq.name} in {len(ranges)} fragment(s)", frames=n, fragments=[list(r) for r in ranges])
 
-    fragments = build_fragments(seq, settings.fragments, device)
+    with single_threaded():  # Open3D's TBB reductions made repeated runs differ by ~1e-15 (nicepipe.o3d)
+        fragments = build_fragments(seq, settings.fragments, device)
     if [(f.start, f.stop) for f in fragments] != ranges:
         raise NicepipeError("redwood fragments: the fragments built do not cover the planned frame ranges")
     for f in fragments:
         steps.step("fragment", f"fragment {f.index}: frames {f.start}-{f.stop - 1}", **f.stats)
 
-    scene = register_fragments(fragments, settings.registration)
+    with single_threaded():
+        scene = register_fragments(fragments, settings.registration)
     steps.step("registration", f"{len(fragments)} fragment(s) registered", **scene.stats)
 
     c2w = frame_trajectory(fragments, scene.poses, n)

@@ -110,6 +110,14 @@ def test_blank_depth_fails_naming_the_stage_and_writes_nothing(synthetic_room: P
     assert not (workspace / "references" / "replica" / "blank").exists()
 
 
+def test_repeated_runs_give_the_same_trajectory_bit_for_bit(synthetic_room: Path) -> None:
+    """Open3D's multi-threaded odometry and ICP made two runs differ by ~1e-15 (3 of 3 repeats);
+    the reference runs them on one thread (nicepipe.o3d.single_threaded)."""
+    first = run_redwood_reference(synthetic_room, FAST).c2w
+    second = run_redwood_reference(synthetic_room, FAST).c2w
+    assert np.array_equal(first, second)
+
+
 @pytest.mark.slow
 def test_tum_fr1_xyz_37_ate(shared_data: Path, tmp_path: Path) -> None:
     path = ingest("tum", "fr1_xyz_37", workspace=tmp_path, src=shared_data / "tum_fr1_xyz_37")
