@@ -54,7 +54,7 @@ class LazyGroup(click.Group):
         try:
             return super().invoke(ctx)
         except NicepipeError as exc:
-            if ctx.params.get("verbose"):
+            if isinstance(ctx.obj, Context) and ctx.obj.verbosity > 0:
                 traceback.print_exc()
             raise UserError(str(exc)) from exc
 
@@ -66,7 +66,9 @@ class LazyGroup(click.Group):
         if target is None:
             return None
         module_name, attr = target.split(":")
-        return getattr(importlib.import_module(module_name), attr)
+        command = getattr(importlib.import_module(module_name), attr)
+        _add_common_options(command)
+        return command
 
 
 class Context:
@@ -82,35 +84,88 @@ class Context:
         return self.verbosity < 0
 
 
-@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.option(
-    "--workspace",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=None,
-    help="Output folder (default: $NICEPIPE_WORKSPACE, else ./nicepipe_work).",
-)
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
-@click.option("-v", "--verbose", count=True, help="More output; tracebacks on errors.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars, only results and errors.")
-@click.version_option(package_name="nicepipe")
-@click.pass_context
-def cli(ctx: click.Context, workspace: Path | None, device: str, verbose: int, quiet: bool) -> None:
-    """nicepipe: NICE-SLAM as a staged, deterministic batch pipeline."""
-    from nicepipe.pipeline.workspace import resolve_workspace
-    from nicepipe.progress import set_quiet
+WORKSPACE_HELP = "Output folder (default: $NICEPIPE_WORKSPACE, else ./nicepipe_work)."
+VERBOSE_HELP = "More output; tracebacks on errors."
+QUIET_HELP = "No progress bars, only results and errors."
 
-    set_quiet(quiet)
-    verbosity = -1 if quiet else verbose
-    logging.basicConfig(
-        level=logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+
+def _check_device(device: str) -> str:
     if device == "cuda":
         import torch
 
         if not torch.cuda.is_available():
             raise NicepipeError("--device cuda: no CUDA device is available to torch on this machine")
-    ctx.obj = Context(resolve_workspace(workspace), device, verbosity)
+    return device
+
+
+def _set_logging(verbose: int) -> None:
+    logging.getLogger().setLevel(logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
+
+
+def _common_after_command(ctx: click.Context, param: click.Parameter, value):  # noqa: ANN001, ANN202
+    """The group's options given after the command name (``nicepipe reconstruct --device cuda``):
+    they update the :class:`Context` the group made, as if given before it."""
+    obj = ctx.find_object(Context)
+    if obj is None or value in (None, False, 0):
+        return value
+    if param.name == "workspace":
+        from nicepipe.pipeline.workspace import resolve_workspace
+
+        obj.workspace = resolve_workspace(value)
+    elif param.name == "device":
+        obj.device = _check_device(value)
+    elif param.name == "verbose":
+        obj.verbosity = max(obj.verbosity, 0) + value
+        _set_logging(obj.verbosity)
+    elif param.name == "quiet":
+        from nicepipe.progress import set_quiet
+
+        set_quiet(True)
+        obj.verbosity = -1
+    return value
+
+
+def _common_options() -> list[click.Option]:
+    """Fresh copies of the group's options for one command (not exposed to its function)."""
+    kw = {"expose_value": False, "callback": _common_after_command}
+    return [
+        click.Option(["--workspace"], type=click.Path(file_okay=False, path_type=Path), default=None, help=WORKSPACE_HELP, **kw),
+        click.Option(["--device"], type=click.Choice(["cpu", "cuda"]), default=None, help="cpu or cuda (default: cpu).", **kw),
+        click.Option(["-v", "--verbose"], count=True, help=VERBOSE_HELP, **kw),
+        click.Option(["-q", "--quiet"], is_flag=True, help=QUIET_HELP, **kw),
+    ]
+
+
+def _add_common_options(command: click.Command) -> None:
+    """Let ``command`` and, for a group, each of its commands take the group's options too."""
+    if getattr(command, "_nicepipe_common", False):
+        return
+    command.params.extend(_common_options())
+    command._nicepipe_common = True  # type: ignore[attr-defined]
+    if isinstance(command, click.Group):
+        for sub in command.commands.values():
+            _add_common_options(sub)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--workspace", type=click.Path(file_okay=False, path_type=Path), default=None, help=WORKSPACE_HELP)
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("-v", "--verbose", count=True, help=VERBOSE_HELP)
+@click.option("-q", "--quiet", is_flag=True, help=QUIET_HELP)
+@click.version_option(package_name="nicepipe")
+@click.pass_context
+def cli(ctx: click.Context, workspace: Path | None, device: str, verbose: int, quiet: bool) -> None:
+    """nicepipe: NICE-SLAM as a staged, deterministic batch pipeline.
+
+    The options above may also follow the command's name (nicepipe reconstruct --device cuda)."""
+    from nicepipe.pipeline.workspace import resolve_workspace
+    from nicepipe.progress import set_quiet
+
+    set_quiet(quiet)
+    verbosity = -1 if quiet else verbose
+    logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
+    _set_logging(verbose)
+    ctx.obj = Context(resolve_workspace(workspace), _check_device(device), verbosity)
 
 
 def main(argv: list[str] | None = None) -> None:
