@@ -77,6 +77,8 @@ def find_sequence(workspace: Path, name: str | None) -> Path:
         if not path.is_file():
             raise NicepipeError(f"sequence file {path} does not exist")
         return path
+    if path.is_file():
+        raise NicepipeError(f"{path} is not a sequence: expected a .h5 file written by `nicepipe ingest`, dataset/scene or scene")
     if "/" in name:
         dataset, scene = name.split("/", 1)
         candidate = sequence_path(workspace, dataset, scene)

@@ -47,3 +47,7 @@ def test_info_errors(nicepipe, workspace):
     bad.write_bytes(b"not hdf5")
     r = nicepipe("info", str(bad))
     assert r.exit_code != 0 and str(bad) in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    other = workspace / "poses.txt"  # an existing file that is not a sequence
+    other.write_text("0 0 0 0 0 0 0 1\n")
+    r = nicepipe("info", str(other))
+    assert r.exit_code == 1 and r.stderr.strip() == f"nicepipe: error: {other} is not a sequence: expected a .h5 file written by `nicepipe ingest`, dataset/scene or scene"
