@@ -102,26 +102,30 @@ def _set_logging(verbose: int) -> None:
     logging.getLogger().setLevel(logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
 
 
-def _common_after_command(ctx: click.Context, param: click.Parameter, value):  # noqa: ANN001, ANN202
-    """The group's options given after the command name (``nicepipe reconstruct --device cuda``):
-    they update the :class:`Context` the group made, as if given before it."""
-    obj = ctx.find_object(Context)
-    if obj is None or value in (None, False, 0):
-        return value
-    if param.name == "workspace":
-        from nicepipe.pipeline.workspace import resolve_workspace
+def _apply_common(obj: Context, workspace: Path | None = None, device: str | None = None, verbose: int = 0, quiet: bool = False) -> None:
+    """Put the group's options into ``obj``: what the group does with them before the command's
+    name, and again for any given after it (``nicepipe reconstruct --device cuda``)."""
+    from nicepipe.progress import set_quiet
+    from nicepipe.pipeline.workspace import resolve_workspace
 
-        obj.workspace = resolve_workspace(value)
-    elif param.name == "device":
-        obj.device = _check_device(value)
-    elif param.name == "verbose":
-        obj.verbosity = max(obj.verbosity, 0) + value
+    if workspace is not None:
+        obj.workspace = resolve_workspace(workspace)
+    if device is not None:
+        obj.device = _check_device(device)
+    if verbose:
+        obj.verbosity = max(obj.verbosity, 0) + verbose
         _set_logging(obj.verbosity)
-    elif param.name == "quiet":
-        from nicepipe.progress import set_quiet
-
+    if quiet:
         set_quiet(True)
         obj.verbosity = -1
+
+
+def _common_after_command(ctx: click.Context, param: click.Parameter, value):  # noqa: ANN001, ANN202
+    """Callback of the group's options repeated on a command: they update the :class:`Context`
+    the group made, as if given before the command's name."""
+    obj = ctx.find_object(Context)
+    if obj is not None:
+        _apply_common(obj, **{param.name: value})
     return value
 
 
@@ -161,11 +165,11 @@ def cli(ctx: click.Context, workspace: Path | None, device: str, verbose: int, q
     from nicepipe.pipeline.workspace import resolve_workspace
     from nicepipe.progress import set_quiet
 
-    set_quiet(quiet)
-    verbosity = -1 if quiet else verbose
+    set_quiet(False)  # process-wide: an in-process caller (CliRunner) may run several commands
     logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
-    _set_logging(verbose)
-    ctx.obj = Context(resolve_workspace(workspace), _check_device(device), verbosity)
+    _set_logging(0)
+    ctx.obj = Context(resolve_workspace(None), "cpu", 0)
+    _apply_common(ctx.obj, workspace, device, verbose, quiet)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -66,12 +66,11 @@ def run_redwood_reference(sequence_path: Path, settings: RedwoodSettings = Redwo
 
     with single_threaded():  # Open3D's TBB reductions made repeated runs differ by ~1e-15 (nicepipe.o3d)
         fragments = build_fragments(seq, settings.fragments, device)
-    if [(f.start, f.stop) for f in fragments] != ranges:
-        raise NicepipeError("redwood fragments: the fragments built do not cover the planned frame ranges")
-    for f in fragments:
-        steps.step("fragment", f"fragment {f.index}: frames {f.start}-{f.stop - 1}", **f.stats)
+        if [(f.start, f.stop) for f in fragments] != ranges:
+            raise NicepipeError("redwood fragments: the fragments built do not cover the planned frame ranges")
+        for f in fragments:
+            steps.step("fragment", f"fragment {f.index}: frames {f.start}-{f.stop - 1}", **f.stats)
 
-    with single_threaded():
         scene = register_fragments(fragments, settings.registration)
     steps.step("registration", f"{len(fragments)} fragment(s) registered", **scene.stats)
 
