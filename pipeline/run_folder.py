@@ -36,18 +36,34 @@ class LoadedRun:
         return Path(self.meta["sequence"])
 
 
-def load_run(run_dir: Path, device: str | torch.device = "cpu") -> LoadedRun:
-    """The state of the run's latest checkpoint (errors name what is missing)."""
+def read_run_json(run_dir: Path) -> dict:
+    """``run.json`` of a run folder, after checking that the folder holds a run at all (every
+    reader of a run folder starts here, so a missing or garbled file reads the same everywhere)."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise NicepipeError(f"run folder {run_dir} does not exist")
     for name in ("config.yaml", "run.json"):
         if not (run_dir / name).is_file():
             raise NicepipeError(f"run folder {run_dir} has no {name}: not a nicepipe run")
+    try:
+        meta = json.loads((run_dir / "run.json").read_text())
+    except ValueError as exc:
+        raise NicepipeError(f"{run_dir / 'run.json'} is not a valid run description (not JSON: {exc})") from exc
+    if not isinstance(meta, dict):
+        raise NicepipeError(f"{run_dir / 'run.json'} is not a valid run description (not a JSON object)")
+    return meta
+
+
+def load_run(run_dir: Path, device: str | torch.device = "cpu") -> LoadedRun:
+    """The state of the run's latest checkpoint (errors name what is missing)."""
+    run_dir = Path(run_dir)
+    meta = read_run_json(run_dir)
     config = load_saved_config(run_dir / "config.yaml")
-    meta = json.loads((run_dir / "run.json").read_text())
     state = ckpt.load_checkpoint(ckpt.latest_checkpoint(run_dir), map_location=device)
-    bound = torch.as_tensor(np.asarray(meta["bound"]), dtype=torch.float32)
+    try:
+        bound = torch.as_tensor(np.asarray(meta["bound"], dtype=np.float64), dtype=torch.float32).reshape(2, 3)
+    except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+        raise NicepipeError(f"{run_dir / 'run.json'} has no valid bound ({type(exc).__name__}: {exc})") from exc
     # decoders come from the checkpoint's state dict, so the random-decoder baseline reloads too
     scene = SceneModel(bound, config.scene, None, torch.Generator().manual_seed(0)).to(device)
     try:

@@ -86,15 +86,11 @@ def open_run_folder(run_dir: Path) -> RunFolder:
     sequence file that is gone.
     """
     from nicepipe.pipeline.checkpoint import latest_checkpoint
+    from nicepipe.pipeline.run_folder import read_run_json
 
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise NicepipeError(f"run folder {run_dir} does not exist")
-    for name in ("config.yaml", "run.json"):
-        if not (run_dir / name).is_file():
-            raise NicepipeError(f"run folder {run_dir} has no {name}: not a nicepipe run")
+    meta = read_run_json(run_dir)
     try:
-        meta = json.loads((run_dir / "run.json").read_text())
         sequence = Path(meta["sequence"])
         frames = [int(i) for i in meta["frames"]]
         bound = np.asarray(meta["bound"], dtype=np.float64).T

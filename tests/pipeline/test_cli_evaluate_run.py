@@ -121,6 +121,25 @@ def test_run_without_checkpoints(nicepipe, ws):
     assert r.exit_code == 1 and "has no checkpoints" in r.stderr
 
 
+def test_garbled_run_json_is_one_line_for_every_reader(nicepipe, ws):
+    """``mesh`` (the scene from the checkpoint) and ``evaluate`` (the run's files) read run.json
+    through the same check: a truncated file or one without a bound names the file."""
+    run = copy_run(ws, "garbled")
+    text = (run / "run.json").read_text()
+    (run / "run.json").write_text(text[: len(text) // 2])
+    for command in ("mesh", "evaluate"):
+        r = nicepipe(command, "garbled", ws=ws)
+        assert r.exit_code == 1 and f"{run / 'run.json'} is not a valid run description" in r.stderr, (command, r.stderr)
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    meta = json.loads(text)
+    del meta["bound"]
+    (run / "run.json").write_text(json.dumps(meta))
+    (run / "mesh.ply").unlink(missing_ok=True)
+    r = nicepipe("mesh", "garbled", ws=ws)
+    assert r.exit_code == 1 and f"{run / 'run.json'} has no valid bound (KeyError" in r.stderr, r.stderr
+    assert not (run / "mesh.ply").exists()
+
+
 def test_missing_ground_truth_mesh_reports_reconstruction_unavailable(nicepipe, ws, shared, tmp_path):
     raw = tmp_path / "raw_without_gt" / SCENE
     shutil.copytree(shared / "raw" / "replica" / SCENE, raw, ignore=shutil.ignore_patterns("gt_mesh.ply"))
