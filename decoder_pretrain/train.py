@@ -26,6 +26,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -568,6 +569,25 @@ def _load_checkpoint(path: Path, level: str, config: TrainConfig) -> dict[str, A
     return payload
 
 
+def middle_checkpoint_can_be_remade(checkpoint_dir: Path, out_dir: Path, config: TrainConfig) -> bool:
+    """True when the fine level's middle checkpoint is missing but ``<out>/middle.pt`` was trained
+    with these settings and seed (the shipped weights, or a run whose checkpoints were deleted).
+
+    The checkpoint the fine level reads is written at the end of the middle level's encoder phase
+    (its encoder: what gives the fine crops their mid features); the grid-fitting phase after it
+    changes only the decoder, which comes from ``middle.pt``. So the encoder phase alone (400
+    steps, about 35 s at 1 thread, against about 25 minutes for the whole level) makes the
+    checkpoint again, as the same seed made it the first time."""
+    shipped = Path(out_dir) / "middle.pt"
+    if checkpoint_path(checkpoint_dir, "middle").is_file() or not shipped.is_file():
+        return False
+    try:
+        key = read_decoder_metadata(shipped).get("config_key")
+    except NicepipeError:
+        return False
+    return key == _key_digest(config, "middle")
+
+
 def load_frozen_middle(checkpoint_dir: Path, out_dir: Path, config: TrainConfig, device: torch.device | str = "cpu") -> FrozenMiddle:
     """The finished middle level (encoder from its checkpoint, decoder = ``<out>/middle.pt``)."""
     path = checkpoint_path(checkpoint_dir, "middle")
@@ -744,16 +764,20 @@ def pretrain(
     *,
     resume: bool = False,
     device: torch.device | str = "cpu",
+    say: Callable[[str], None] | None = None,
 ) -> dict[str, LevelResult]:
     """Train ``levels`` (in coarse, middle, fine order) and write their weights into ``out_dir``.
 
     The fine level uses the middle level's final checkpoint and ``<out_dir>/middle.pt``, so it can
-    run alone after an earlier ``middle``.
+    run alone after an earlier ``middle``; when only the checkpoint is missing and ``middle.pt``
+    has these settings' key, the middle level's encoder phase is run again to make it
+    (:func:`middle_checkpoint_can_be_remade`), which ``say`` is told.
     """
     order = [lvl for lvl in OCCUPANCY_LEVELS if lvl in levels]
     if not order or len(order) != len(set(levels)):
         raise NicepipeError(f"pretrain levels must be among {OCCUPANCY_LEVELS}, got {levels}")
-    if "fine" in order and "middle" not in order:
+    remake_middle = "fine" in order and "middle" not in order and middle_checkpoint_can_be_remade(checkpoint_dir, out_dir, config)
+    if "fine" in order and "middle" not in order and not remake_middle:
         load_frozen_middle(checkpoint_dir, out_dir, config)  # fail before the slow part if the middle level is missing
     pool = RoomPool.build(training_room_seeds(config.seed, config.data.pool_rooms), config.data.surface_points, "pretrain rooms")
     held_out = RoomPool.build(held_out_room_seeds(config.validation_rooms, skip=100), config.data.surface_points, "held-out rooms")
@@ -770,6 +794,12 @@ def pretrain(
         "machine": machine(),
     }
     results: dict[str, LevelResult] = {}
+    if remake_middle:
+        if say is not None:
+            say(f"{checkpoint_path(checkpoint_dir, 'middle')} is missing: running the middle level's encoder phase again "
+                f"({config.levels['middle'].iterations} steps) to make it; {Path(out_dir) / 'middle.pt'} is kept")
+        train_level("middle", config, pool, validation_batch("middle", config, held_out), out_dir, checkpoint_dir,
+                    device=device, stop_after=config.levels["middle"].iterations)
     for level in order:
         middle = load_frozen_middle(checkpoint_dir, out_dir, config, device) if level == "fine" else None
         results[level] = train_level(level, config, pool, validation_batch(level, config, held_out), out_dir, checkpoint_dir,

@@ -61,7 +61,8 @@ def pretrain(obj, level, iters, out, seed, resume, rooms, threads, recipe) -> No
     out_dir = ensure_writable_dir(out if out is not None else default_out_dir(obj.workspace))
     ckpt_dir = ensure_writable_dir(obj.workspace / "pretrain" / "checkpoints" / f"seed{seed}")
     levels = ["coarse", "middle", "fine"] if level == "all" else [level]
-    results = run_pretrain(levels, config, out_dir, ckpt_dir, resume=resume, device=obj.device)
+    say = None if obj.quiet else (lambda line: click.echo(line, err=True))
+    results = run_pretrain(levels, config, out_dir, ckpt_dir, resume=resume, device=obj.device, say=say)
     for name, r in results.items():
         m = r.metrics
         fit = f"  grid-fitting IoU {m['fit_slot_iou']:.4f}" if "fit_slot_iou" in m else ""

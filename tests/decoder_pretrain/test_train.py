@@ -21,9 +21,12 @@ from nicepipe.decoder_pretrain.train import (
     TrainConfig,
     _key_digest,
     build_models,
+    checkpoint_path,
     crop_geometry,
     interpolate_crops,
     load_frozen_middle,
+    middle_checkpoint_can_be_remade,
+    pretrain,
     train_level,
     validation_batch,
 )
@@ -199,6 +202,31 @@ def test_a_key_optional_field_at_its_default_leaves_the_key_unchanged():
 def test_fine_needs_the_middle_level(tmp_path):
     with pytest.raises(NicepipeError, match="--level middle"):
         load_frozen_middle(tmp_path / "ckpt", tmp_path / "out", tiny_config())
+
+
+def test_fine_remakes_a_missing_middle_checkpoint_from_the_encoder_phase(tmp_path):
+    """``--level fine`` beside a ``middle.pt`` of the same settings but no middle checkpoint (the
+    shipped weights; a run whose checkpoints were deleted): the encoder phase is run again, gives
+    the checkpoint the full middle run wrote bit for bit, and ``middle.pt`` stays as it was."""
+    cfg = tiny_config(4, fit_steps=3)
+    out, ckpt = tmp_path / "out", tmp_path / "ckpt"
+    pretrain(["middle"], cfg, out, ckpt)
+    original = torch.load(checkpoint_path(ckpt, "middle"), weights_only=False)
+    shipped = (out / "middle.pt").read_bytes()
+    checkpoint_path(ckpt, "middle").unlink()
+    said: list[str] = []
+    results = pretrain(["fine"], cfg, out, ckpt, say=said.append)
+    assert len(said) == 1 and "middle.ckpt is missing: running the middle level's encoder phase again (4 steps)" in said[0]
+    remade = torch.load(checkpoint_path(ckpt, "middle"), weights_only=False)
+    assert remade["iteration"] == original["iteration"] == 4
+    assert all(torch.equal(remade["encoder"][k], original["encoder"][k]) for k in original["encoder"])
+    assert (out / "middle.pt").read_bytes() == shipped and results["fine"].weights == out / "fine.pt"
+    # a middle.pt of other settings (here another seed) is not remade from: the old error
+    other = replace(cfg, seed=1)
+    checkpoint_path(ckpt, "middle").unlink()
+    assert not middle_checkpoint_can_be_remade(ckpt, out, other)
+    with pytest.raises(NicepipeError, match="--level middle"):
+        pretrain(["fine"], other, out, ckpt)
 
 
 def test_pretraining_starts_from_xavier_projections():
