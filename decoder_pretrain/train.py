@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -582,10 +582,14 @@ def middle_checkpoint_can_be_remade(checkpoint_dir: Path, out_dir: Path, config:
     if checkpoint_path(checkpoint_dir, "middle").is_file() or not shipped.is_file():
         return False
     try:
-        key = read_decoder_metadata(shipped).get("config_key")
+        return _has_middle_key(shipped, config)
     except NicepipeError:
         return False
-    return key == _key_digest(config, "middle")
+
+
+def _has_middle_key(path: Path, config: TrainConfig) -> bool:
+    """Whether the middle weights at ``path`` were trained with ``config``'s middle settings and seed."""
+    return read_decoder_metadata(path).get("config_key") == _key_digest(config, "middle")
 
 
 def load_frozen_middle(checkpoint_dir: Path, out_dir: Path, config: TrainConfig, device: torch.device | str = "cpu") -> FrozenMiddle:
@@ -602,7 +606,7 @@ def load_frozen_middle(checkpoint_dir: Path, out_dir: Path, config: TrainConfig,
     decoder.load_state_dict(payload["decoder"])
     shipped_path = Path(out_dir) / "middle.pt"
     shipped = load_decoder(shipped_path, "middle", DecoderArchitecture(feature_dim=config.encoder.out_features))
-    if read_decoder_metadata(shipped_path).get("config_key") != _key_digest(config, "middle"):
+    if not _has_middle_key(shipped_path, config):
         raise NicepipeError(f"{shipped_path} was not trained with these settings and seed; retrain the middle level")
     for module in (encoder, decoder, shipped):
         module.requires_grad_(False).eval().to(device)
@@ -776,8 +780,9 @@ def pretrain(
     order = [lvl for lvl in OCCUPANCY_LEVELS if lvl in levels]
     if not order or len(order) != len(set(levels)):
         raise NicepipeError(f"pretrain levels must be among {OCCUPANCY_LEVELS}, got {levels}")
-    remake_middle = "fine" in order and "middle" not in order and middle_checkpoint_can_be_remade(checkpoint_dir, out_dir, config)
-    if "fine" in order and "middle" not in order and not remake_middle:
+    fine_alone = "fine" in order and "middle" not in order
+    remake_middle = fine_alone and middle_checkpoint_can_be_remade(checkpoint_dir, out_dir, config)
+    if fine_alone and not remake_middle:
         load_frozen_middle(checkpoint_dir, out_dir, config)  # fail before the slow part if the middle level is missing
     pool = RoomPool.build(training_room_seeds(config.seed, config.data.pool_rooms), config.data.surface_points, "pretrain rooms")
     held_out = RoomPool.build(held_out_room_seeds(config.validation_rooms, skip=100), config.data.surface_points, "held-out rooms")
