@@ -114,12 +114,16 @@ def update_record(out_dir: Path, level: str, entry: dict[str, Any], common: dict
 
     The top-level provenance (command, code version, machine, ...) then describes the latest run;
     a level entry written before levels carried their own keeps the old top-level values, so that
-    ``--level coarse`` after ``--level all`` does not claim the other levels for its command."""
+    ``--level coarse`` after ``--level all`` does not claim the other levels for its command. A key
+    the old top level lacks is written as null ("not recorded") rather than left out: left out, the
+    next run would fill it from the top level, which by then describes that earlier ``--level``
+    run, not the one that made the level (how session 7's middle and fine entries came to name
+    session 21's machine)."""
     record = read_record(out_dir)
     for other in record.get("levels", {}).values():
         for key in PROVENANCE:
-            if key in record and key not in other:
-                other[key] = record[key]
+            if key not in other:
+                other[key] = record.get(key)
     record.update(common)
     levels = record.setdefault("levels", {})
     levels[level] = entry

@@ -338,6 +338,26 @@ def test_a_later_level_run_leaves_the_other_levels_their_provenance(tmp_path):
     assert record["levels"]["middle"]["machine"] == {"cpu": "A"}
 
 
+
+def test_provenance_an_old_record_never_held_stays_unrecorded_through_later_runs(tmp_path):
+    """A record from before ``machine`` existed: two later ``--level coarse`` runs must not give the
+    middle level the first of them's machine (the second used to copy it from the top level)."""
+    from nicepipe.decoder_pretrain.record import update_record
+
+    old = {"command": "nicepipe pretrain --level all", "torch": "2.0", "seed": 0}
+    for level in ("coarse", "middle"):
+        update_record(tmp_path, level, {"iterations": 1}, old)
+    record = json.loads((tmp_path / "pretrain.json").read_text())
+    for entry in record["levels"].values():
+        entry.pop("command", None), entry.pop("torch", None)
+    (tmp_path / "pretrain.json").write_text(json.dumps(record))
+    for cpu in ("B", "C"):
+        new = {"command": f"coarse on {cpu}", "torch": "2.13", "machine": {"cpu": cpu}, "seed": 0}
+        update_record(tmp_path, "coarse", {"iterations": 2, **new}, new)
+    middle = json.loads((tmp_path / "pretrain.json").read_text())["levels"]["middle"]
+    assert middle["command"] == old["command"] and middle["torch"] == "2.0"
+    assert "machine" in middle and middle["machine"] is None
+
 def test_exact_residual_is_zero_for_a_zero_fine_feature_and_still_learns(pools, tmp_path):
     cfg = tiny_config(3)
     _train("middle", cfg, pools, tmp_path)
