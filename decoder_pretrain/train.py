@@ -577,7 +577,10 @@ def middle_checkpoint_can_be_remade(checkpoint_dir: Path, out_dir: Path, config:
     (its encoder: what gives the fine crops their mid features); the grid-fitting phase after it
     changes only the decoder, which comes from ``middle.pt``. So the encoder phase alone (400
     steps, about 35 s at 1 thread, against about 25 minutes for the whole level) makes the
-    checkpoint again, as the same seed made it the first time."""
+    checkpoint again, as the same seed made it the first time, on the same CPU type and thread
+    count: elsewhere the encoder differs in its last bits, and so does the fine level trained on
+    it (session 27: the shipped ``middle.pt`` came from another CPU type than the AVX-512 EPYC
+    that remade its checkpoint, README "Determinism")."""
     shipped = Path(out_dir) / "middle.pt"
     if checkpoint_path(checkpoint_dir, "middle").is_file() or not shipped.is_file():
         return False

@@ -1,0 +1,67 @@
+"""The shipped weights come from the default ``nicepipe pretrain``: re-run a level's encoder phase
+with the seed and settings of ``decoders/pretrain.json`` and it must end on the recorded loss and
+held-out IoU exactly.
+
+Bits are per CPU type (README, "Determinism"), so a level made on another CPU, or one whose record
+does not say where it was made, is skipped with that reason. The encoder phase is the cheap part
+of a level (coarse about 20 s, middle about 35 s at 1 thread); its figures are a fingerprint of the
+data, the start and the optimiser, which every later phase builds on. A code change that moves
+them no longer makes the shipped weights, and the record would claim otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from nicepipe.decoder_pretrain.record import repository_root
+from nicepipe.decoder_pretrain.train import (
+    RECIPES,
+    RoomPool,
+    TrainConfig,
+    _key_digest,
+    checkpoint_path,
+    held_out_room_seeds,
+    train_level,
+    training_room_seeds,
+    validation_batch,
+)
+from nicepipe.runtime import machine
+
+pytestmark = pytest.mark.slow
+
+ROOT = repository_root()
+
+
+def _shipped_entry(level: str) -> dict:
+    if ROOT is None:
+        pytest.skip("not run from a checkout: no decoders/pretrain.json")
+    return json.loads((ROOT / "decoders" / "pretrain.json").read_text())["levels"][level]
+
+
+@pytest.mark.parametrize("level", ["coarse", "middle"])
+def test_shipped_level_encoder_phase_is_reproduced(level, tmp_path, one_torch_thread):
+    entry = _shipped_entry(level)
+    made_on, here = entry.get("machine"), machine()
+    if made_on is None:
+        pytest.skip(f"the shipped {level} level's record does not say which CPU made it")
+    where = ("cpu", "cpu_capability", "torch")
+    if any(made_on.get(k) != here[k] for k in where) or entry.get("torch_threads") != 1:
+        pytest.skip(f"the shipped {level} level was made on {[made_on.get(k) for k in where]} with "
+                    f"{entry.get('torch_threads')} threads; this is {[here[k] for k in where]}")
+    config = TrainConfig(seed=entry["seed"], levels=RECIPES["held-out"]())
+    assert _key_digest(config, level) == entry["config_key"], "the shipped level is not the default recipe's"
+    pool = RoomPool.build(training_room_seeds(config.seed, config.data.pool_rooms), config.data.surface_points, "pretrain rooms")
+    held = RoomPool.build(held_out_room_seeds(config.validation_rooms, skip=100), config.data.surface_points, "held-out rooms")
+    steps = config.levels[level].iterations
+    ckpt_dir = tmp_path / "checkpoints"
+    ckpt_dir.mkdir()
+    assert train_level(level, config, pool, validation_batch(level, config, held), tmp_path / "out", ckpt_dir, stop_after=steps) is None
+    history = torch.load(checkpoint_path(ckpt_dir, level), weights_only=False)["history"]
+    losses = [h["loss"] for h in history]
+    assert len(losses) == steps == entry["iterations"]
+    assert float(np.mean(losses[-max(1, steps // 10):])) == entry["metrics"]["loss"]
+    assert history[-1]["val_iou"] == entry["metrics"]["val_iou"]
