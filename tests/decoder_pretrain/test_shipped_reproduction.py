@@ -4,9 +4,9 @@ held-out IoU exactly.
 
 Bits are per CPU type (README, "Determinism"), so a level made on another CPU, or one whose record
 does not say where it was made, is skipped with that reason. The encoder phase is the cheap part
-of a level (coarse about 20 s, middle about 35 s at 1 thread); its figures are a fingerprint of the
-data, the start and the optimiser, which every later phase builds on. A code change that moves
-them no longer makes the shipped weights, and the record would claim otherwise.
+of a level (coarse: about 20 s at 1 thread); its figures are a fingerprint of the data, the start
+and the optimiser, which every later phase builds on. A code change that moves them no longer
+makes the shipped weights, and the record would claim otherwise.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import torch
 
 from nicepipe.decoder_pretrain.record import repository_root
 from nicepipe.decoder_pretrain.train import (
-    RECIPES,
     RoomPool,
     TrainConfig,
     _key_digest,
@@ -42,8 +41,11 @@ def _shipped_entry(level: str) -> dict:
     return json.loads((ROOT / "decoders" / "pretrain.json").read_text())["levels"][level]
 
 
-@pytest.mark.parametrize("level", ["coarse", "middle"])
-def test_shipped_level_encoder_phase_is_reproduced(level, tmp_path, one_torch_thread):
+def test_shipped_coarse_encoder_phase_is_reproduced(tmp_path, one_torch_thread):
+    """Coarse only: the middle and fine levels' record does not say which CPU made them, and on
+    the AVX-512 EPYC their encoder phases end elsewhere (middle held-out IoU 0.54192 against the
+    record's 0.54110, README "Determinism"), so there is nothing to compare them with here."""
+    level = "coarse"
     entry = _shipped_entry(level)
     made_on, here = entry.get("machine"), machine()
     if made_on is None:
@@ -52,7 +54,7 @@ def test_shipped_level_encoder_phase_is_reproduced(level, tmp_path, one_torch_th
     if any(made_on.get(k) != here[k] for k in where) or entry.get("torch_threads") != 1:
         pytest.skip(f"the shipped {level} level was made on {[made_on.get(k) for k in where]} with "
                     f"{entry.get('torch_threads')} threads; this is {[here[k] for k in where]}")
-    config = TrainConfig(seed=entry["seed"], levels=RECIPES["held-out"]())
+    config = TrainConfig(seed=entry["seed"])  # the default recipe, as the shipped weights must be
     assert _key_digest(config, level) == entry["config_key"], "the shipped level is not the default recipe's"
     pool = RoomPool.build(training_room_seeds(config.seed, config.data.pool_rooms), config.data.surface_points, "pretrain rooms")
     held = RoomPool.build(held_out_room_seeds(config.validation_rooms, skip=100), config.data.surface_points, "held-out rooms")
