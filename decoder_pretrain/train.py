@@ -178,7 +178,9 @@ def mixed_fine_levels() -> dict[str, LevelSettings]:
     default run's middle checkpoint and ``middle.pt``). Meets the fine ``decoders eval`` targets
     (0.9710 / 0.9013 on the protocol rooms, shipped 0.9638 / 0.8889) and maps as well without
     moving objects, but worse with one (session 9, rooms 0-7 x 3 run seeds: mean ATE 0.789 vs
-    0.768 cm static, 0.846 vs 0.774 cm moving object; docs/DECODER_PRIOR_LOG.md), so it is not the default."""
+    0.768 cm static, 0.846 vs 0.774 cm moving object; docs/DECODER_PRIOR_LOG.md), so it is not the default.
+    Re-made on another CPU type against that CPU's own default fine level (session 27): 0.9731 /
+    0.9047, and +0.133 cm over 32 runs (t 3.60), +0.149 with the moving object."""
     levels = held_out_levels()
     fine = levels["fine"]
     return {**levels, "fine": replace(fine, fit=replace(fine.fit, region_points_cycle=(50_000, 200_000)))}
