@@ -456,6 +456,12 @@ def _key_digest(config: TrainConfig, level: str) -> str:
     return hashlib.sha256(json.dumps(_level_key(config, level), sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def tail_loss(losses: list[float]) -> float:
+    """A level's recorded loss: the mean over its last tenth of steps (one step's loss is noisy)."""
+    tail = losses[-max(1, len(losses) // 10):]
+    return float(np.mean(tail)) if tail else float("nan")
+
+
 def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder: OccupancyDecoder, pool: RoomPool,
                checkpoint_dir: Path, resume: bool, middle: FrozenMiddle | None, device: torch.device | str,
                stop_after: int | None) -> dict[str, float] | None:
@@ -507,8 +513,7 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
             bar.close()
             return None
     bar.close()
-    tail = losses[-max(1, len(losses) // 10):]
-    return {"fit_bce": float(np.mean(tail)) if tail else float("nan"), "fit_slot_iou": phase.slot_iou()}
+    return {"fit_bce": tail_loss(losses), "fit_slot_iou": phase.slot_iou()}
 
 
 def _speed_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder: OccupancyDecoder, pool: RoomPool,
@@ -716,8 +721,7 @@ def train_level(
             return None
     bar.close()
 
-    tail = losses[-max(1, len(losses) // 10):]
-    metrics: dict[str, Any] = {"loss": float(np.mean(tail)) if tail else float("nan"), "val_iou": float(val_iou)}
+    metrics: dict[str, Any] = {"loss": tail_loss(losses), "val_iou": float(val_iou)}
     if settings.fit is not None and settings.fit.steps > 0:
         fit_stop = None if stop_after is None else stop_after - settings.iterations
         fitted = _fit_phase(level, config, settings, decoder, pool, checkpoint_dir, resume, middle, device, fit_stop)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 import torch
 
@@ -24,6 +23,7 @@ from nicepipe.decoder_pretrain.train import (
     _key_digest,
     checkpoint_path,
     held_out_room_seeds,
+    tail_loss,
     train_level,
     training_room_seeds,
     validation_batch,
@@ -65,5 +65,5 @@ def test_shipped_coarse_encoder_phase_is_reproduced(tmp_path, one_torch_thread):
     history = torch.load(checkpoint_path(ckpt_dir, level), weights_only=False)["history"]
     losses = [h["loss"] for h in history]
     assert len(losses) == steps == entry["iterations"]
-    assert float(np.mean(losses[-max(1, steps // 10):])) == entry["metrics"]["loss"]
+    assert tail_loss(losses) == entry["metrics"]["loss"]
     assert history[-1]["val_iou"] == entry["metrics"]["val_iou"]

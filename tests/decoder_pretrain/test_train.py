@@ -338,7 +338,6 @@ def test_a_later_level_run_leaves_the_other_levels_their_provenance(tmp_path):
     assert record["levels"]["middle"]["machine"] == {"cpu": "A"}
 
 
-
 def test_provenance_an_old_record_never_held_stays_unrecorded_through_later_runs(tmp_path):
     """A record from before ``machine`` existed: two later ``--level coarse`` runs must not give the
     middle level the first of them's machine (the second used to copy it from the top level)."""
@@ -357,6 +356,7 @@ def test_provenance_an_old_record_never_held_stays_unrecorded_through_later_runs
     middle = json.loads((tmp_path / "pretrain.json").read_text())["levels"]["middle"]
     assert middle["command"] == old["command"] and middle["torch"] == "2.0"
     assert "machine" in middle and middle["machine"] is None
+
 
 def test_exact_residual_is_zero_for_a_zero_fine_feature_and_still_learns(pools, tmp_path):
     cfg = tiny_config(3)
