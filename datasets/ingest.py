@@ -28,7 +28,7 @@ from nicepipe.datasets.readers.base import SourceFrame, SourceLayout, depth_to_m
 from nicepipe.datasets.store import SequenceWriter
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.camera import Camera
-from nicepipe.pipeline.workspace import ensure_writable_dir, raw_dir, sequence_path
+from nicepipe.pipeline.workspace import raw_dir, sequence_path, writable_dir_removed_on_failure
 from nicepipe.progress import progress
 
 RAW_ENV = "NICEPIPE_RAW"
@@ -172,48 +172,47 @@ def ingest(
     out = sequence_path(workspace, dataset, scene)
     if out.exists() and not overwrite:
         raise NicepipeError(f"sequence {out} already exists; pass --overwrite to replace it")
-    ensure_writable_dir(out.parent)
+    with writable_dir_removed_on_failure(out.parent):
+        if src is not None:
+            folder = Path(src)
+            if not folder.is_dir():
+                raise NicepipeError(f"source folder {folder} does not exist")
+        else:
+            try:
+                folder = find_source(dataset, scene, workspace)
+            except NicepipeError:
+                if not download:
+                    raise
+                # into $NICEPIPE_RAW/<dataset> when set, else <workspace>/raw/<dataset>
+                folder = download_scene(dataset, scene, raw_dataset_dirs(dataset, workspace)[0])
 
-    if src is not None:
-        folder = Path(src)
-        if not folder.is_dir():
-            raise NicepipeError(f"source folder {folder} does not exist")
-    else:
-        try:
-            folder = find_source(dataset, scene, workspace)
-        except NicepipeError:
-            if not download:
-                raise
-            # into $NICEPIPE_RAW/<dataset> when set, else <workspace>/raw/<dataset>
-            folder = download_scene(dataset, scene, raw_dataset_dirs(dataset, workspace)[0])
+        settings = known_scenes.dataset_defaults(dataset).preprocessing
+        layout = READERS[dataset](folder, settings)
+        chosen = select_frames(layout.frames, frames, folder)
+        for f in chosen:
+            for p in (f.rgb_path, f.depth_path):
+                if not p.is_file():
+                    raise NicepipeError(f"image {p} listed for frame {f.index} does not exist")
+        size = _image_size(chosen[0].depth_path, layout.depth_format)
+        cam = resolve_camera(dataset, scene, layout, size, intrinsics, depth_scale)
+        pre = FramePreprocessor(cam.camera, cam.distortion, settings)
 
-    settings = known_scenes.dataset_defaults(dataset).preprocessing
-    layout = READERS[dataset](folder, settings)
-    chosen = select_frames(layout.frames, frames, folder)
-    for f in chosen:
-        for p in (f.rgb_path, f.depth_path):
-            if not p.is_file():
-                raise NicepipeError(f"image {p} listed for frame {f.index} does not exist")
-    size = _image_size(chosen[0].depth_path, layout.depth_format)
-    cam = resolve_camera(dataset, scene, layout, size, intrinsics, depth_scale)
-    pre = FramePreprocessor(cam.camera, cam.distortion, settings)
+        steps: list[dict] = list(layout.steps)
+        if frames is not None:
+            steps.append({"step": "select", "start": frames.start, "stop": frames.stop, "step_size": frames.step,
+                          "source_frames": len(layout.frames), "kept": len(chosen)})
+        steps += pre.steps
+        steps.append({"step": "camera", "from": cam.origin, "source": cam.camera.as_dict(), "source_depth_scale": cam.depth_scale})
+        store_scale = known_scenes.FLOAT_DEPTH_STORE_SCALE if layout.depth_format == "exr" else cam.depth_scale
 
-    steps: list[dict] = list(layout.steps)
-    if frames is not None:
-        steps.append({"step": "select", "start": frames.start, "stop": frames.stop, "step_size": frames.step,
-                      "source_frames": len(layout.frames), "kept": len(chosen)})
-    steps += pre.steps
-    steps.append({"step": "camera", "from": cam.origin, "source": cam.camera.as_dict(), "source_depth_scale": cam.depth_scale})
-    store_scale = known_scenes.FLOAT_DEPTH_STORE_SCALE if layout.depth_format == "exr" else cam.depth_scale
-
-    with SequenceWriter(
-        out, dataset=dataset, scene=scene, camera=pre.output_camera, depth_scale=store_scale, source=str(folder.resolve()),
-        preprocess=steps, has_pose=layout.has_pose, expected_frames=len(chosen),
-    ) as writer, progress(total=len(chosen), desc=f"ingest {dataset}/{scene}", unit="frame") as bar:
-        for frame in decode_in_order(chosen, lambda f: _load(f, layout, cam.depth_scale, pre)):
-            writer.append(frame)
-            bar.update(1)
-    return out
+        with SequenceWriter(
+            out, dataset=dataset, scene=scene, camera=pre.output_camera, depth_scale=store_scale, source=str(folder.resolve()),
+            preprocess=steps, has_pose=layout.has_pose, expected_frames=len(chosen),
+        ) as writer, progress(total=len(chosen), desc=f"ingest {dataset}/{scene}", unit="frame") as bar:
+            for frame in decode_in_order(chosen, lambda f: _load(f, layout, cam.depth_scale, pre)):
+                writer.append(frame)
+                bar.update(1)
+        return out
 
 
 def decode_in_order(frames: list[SourceFrame], load: Callable[[SourceFrame], Frame], workers: int | None = None) -> Iterator[Frame]:

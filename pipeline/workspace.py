@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from nicepipe.errors import NicepipeError
@@ -57,6 +59,28 @@ def ensure_writable_dir(path: Path) -> Path:
     if not os.access(path, os.W_OK):
         raise NicepipeError(f"folder {path} is not writable")
     return path
+
+
+@contextmanager
+def writable_dir_removed_on_failure(path: Path) -> Iterator[Path]:
+    """``ensure_writable_dir`` for a command that may still fail: if the body raises, the folders
+    this call created are removed again while they are empty, so a failed command leaves the
+    workspace as it found it (no empty ``sequences/tum/`` after an ingest that found no source)."""
+    created: list[Path] = []
+    p = Path(path)
+    while not p.exists() and p != p.parent:
+        created.append(p)
+        p = p.parent
+    ensure_writable_dir(Path(path))
+    try:
+        yield Path(path)
+    except BaseException:
+        for folder in created:  # deepest first
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (something else wrote there) or already gone
+                break
+        raise
 
 
 def latest_sequence(workspace: Path) -> Path:

@@ -21,7 +21,11 @@ CAM = Camera(64, 48, 60.0, 60.0, 31.5, 23.5)
 
 
 def leftovers(root: Path) -> list[str]:
-    return sorted(str(p) for p in root.rglob("*") if p.suffix in (".h5", ".partial") or p.name.endswith(".partial"))
+    """Sequence files, partial files and empty folders a failed ingest made under ``sequences/``."""
+    files = [p for p in root.rglob("*") if p.suffix in (".h5", ".partial") or p.name.endswith(".partial")]
+    seqs = root / "sequences"
+    empty = [d for d in [seqs, *seqs.rglob("*")] if d.is_dir() and not any(d.iterdir())]
+    return sorted(str(p) for p in files + empty)
 
 
 def assert_clean_error(result, workspace: Path, *fragments: str) -> None:
