@@ -35,7 +35,7 @@ def baseline() -> None:
 @click.pass_obj
 def tsdf(obj, run, resolution, voxel, trunc_voxels, depth_max, no_evaluate, protocol, samples, depth_views, seed, as_json) -> None:  # noqa: ANN001
     """TSDF-fuse the depth of RUN's sequence with RUN's estimated poses (default: the latest run)."""
-    from nicepipe.pipeline.workspace import find_run
+    from nicepipe.pipeline.workspace import ensure_writable_dir, find_run
     from nicepipe.tools.baseline import tsdf_baseline
     from nicepipe.tools.evaluation import EvaluationSettings
     from nicepipe.tools.report import terminal_table
@@ -43,7 +43,7 @@ def tsdf(obj, run, resolution, voxel, trunc_voxels, depth_max, no_evaluate, prot
 
     if voxel is not None and voxel <= 0:
         raise NicepipeError(f"--voxel must be a positive number of metres, got {voxel}")
-    run_dir = find_run(obj.workspace, run)
+    run_dir = ensure_writable_dir(find_run(obj.workspace, run))  # before the fusion, not after
     result = tsdf_baseline(run_dir, resolution=None if voxel is not None else resolution, voxel=voxel, trunc_voxels=trunc_voxels,
                            depth_max=depth_max, device=obj.device)
     click.echo(f"{result.path}: TSDF fusion of {result.frames} frames, voxel {100 * result.voxel_size:.2f} cm, "

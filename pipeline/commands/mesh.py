@@ -14,11 +14,11 @@ import click
 def mesh(obj, run, resolution, voxel_size, no_predict) -> None:  # noqa: ANN001
     """Extract the mesh of RUN (name or folder; default: the most recent run)."""
     from nicepipe.pipeline.run_folder import load_run
-    from nicepipe.pipeline.workspace import find_run
+    from nicepipe.pipeline.workspace import ensure_writable_dir, find_run
     from nicepipe.tools.mesh_sampling import save_open3d_mesh
     from nicepipe.tools.meshing import MeshSettings, extract_mesh
 
-    run_dir = find_run(obj.workspace, run)
+    run_dir = ensure_writable_dir(find_run(obj.workspace, run))  # before the minutes of marching cubes
     loaded = load_run(run_dir, obj.device)
     settings = MeshSettings(resolution=resolution, voxel_size=voxel_size, predict=not no_predict)
     result = extract_mesh(loaded.scene, loaded.observed, settings)

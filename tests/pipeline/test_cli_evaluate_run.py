@@ -146,6 +146,28 @@ def test_garbled_run_json_is_one_line_for_every_reader(nicepipe, ws):
     assert not (run / "mesh.ply").exists()
 
 
+def test_mesh_and_baseline_refuse_an_unwritable_run_before_the_work(nicepipe, ws, monkeypatch):
+    """Permission bits do not bind root (CI), so the run folder's write check is made to fail."""
+    import os
+
+    from nicepipe.tools import baseline, meshing
+
+    run = copy_run(ws, "readonly")
+    (run / "mesh.ply").unlink(missing_ok=True)
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode, **kw: False if Path(path) == run and mode == os.W_OK else real_access(path, mode, **kw))
+
+    def work(*args, **kwargs):
+        raise AssertionError("the work started before the write check")
+
+    monkeypatch.setattr(meshing, "extract_mesh", work)
+    monkeypatch.setattr(baseline, "tsdf_baseline", work)
+    for command in (("mesh",), ("baseline", "tsdf")):
+        r = nicepipe(*command, "readonly", ws=ws)
+        assert r.exit_code == 1 and r.stderr.strip() == f"nicepipe: error: folder {run} is not writable", (command, r.stderr)
+    assert not (run / "mesh.ply").exists() and not list(run.glob("baseline_tsdf_*"))
+
+
 def test_resume_checks_the_saved_device_and_refuses_a_new_one(nicepipe, ws):
     import torch
 
