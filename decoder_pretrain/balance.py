@@ -18,8 +18,9 @@ encoder phase's and the grid-fitting phase's losses of the level it is set for. 
 (docs/DECODER_PRIOR_LOG.md, session 16): over run seeds 0-2 it lifts the coarse decoder's
 200-step IoU on ``decoders eval``'s rooms by 0.013-0.020, to 0.895-0.898 (random decoders
 average 0.898), and by 0.012-0.024 on eight other rooms (experiment script); not past the
-protocol's baseline draw (0.905), and SLAM is not better with it, so it is ``pretrain --recipe
-balanced-coarse``, not the default.
+protocol's baseline draw (0.905), and SLAM is not better with it, so alone it is ``pretrain
+--recipe balanced-coarse``; the default recipe's coarse level carries it together with the
+orthogonality term (:mod:`~nicepipe.decoder_pretrain.orthogonality`, since session 24).
 """
 
 from __future__ import annotations

@@ -31,6 +31,8 @@ from nicepipe.errors import NicepipeError
 TRAIN_ROOM_SEED_BASE = 100_000
 """Training room ``i`` of run seed ``s`` is ``generate_room(TRAIN_ROOM_SEED_BASE + s * MAX_POOL_ROOMS + i)``."""
 MAX_POOL_ROOMS = 10_000
+SEED_LIMIT = 100_000
+"""Run seeds are in ``[0, SEED_LIMIT)``: room seeds of the training pools stay below the held-out rooms' range."""
 HELD_OUT_ROOM_SEED_TOP = 2**31 - 1
 """Held-out rooms (training's validation IoU, ``nicepipe decoders eval``) are ``TOP - k``."""
 
@@ -90,10 +92,14 @@ def seeded(seed: int, *keys: int) -> int:
     return int(np.random.SeedSequence([seed, *keys]).generate_state(1, dtype=np.uint64)[0] % (2**63 - 1))
 
 
+def check_seed(seed: int) -> None:
+    if not 0 <= seed < SEED_LIMIT:
+        raise NicepipeError(f"pretrain seed must be in [0, {SEED_LIMIT}), got {seed}")
+
+
 def training_room_seeds(seed: int, count: int) -> list[int]:
     """The room seeds of the training pool of run seed ``seed``."""
-    if not 0 <= seed < 100_000:
-        raise NicepipeError(f"pretrain seed must be in [0, 100000), got {seed}")
+    check_seed(seed)
     return [TRAIN_ROOM_SEED_BASE + seed * MAX_POOL_ROOMS + i for i in range(count)]
 
 

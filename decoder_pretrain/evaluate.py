@@ -92,8 +92,8 @@ class EvalProtocol:
     ``lr_fine / lr_middle`` (run-config defaults, 5e-3 / 0.1). It changes no protocol figure."""
 
     def __post_init__(self) -> None:
-        if not 0 < self.short_iters <= self.standard_iters:
-            raise NicepipeError(f"decoders eval: need 0 < short_iters <= standard_iters, got {self.short_iters}, {self.standard_iters}")
+        if not 0 < self.short_iters < self.standard_iters:  # equal budgets would record one of the two
+            raise NicepipeError(f"decoders eval: need 0 < short_iters < standard_iters, got {self.short_iters}, {self.standard_iters}")
         if self.rooms <= 0 or self.batch <= 0 or self.test_points < 2 or self.fit_pool < self.batch or not self.mapping_fine_ratio > 0:
             raise NicepipeError(f"decoders eval: invalid protocol sizes {asdict(self)}")
 
@@ -118,7 +118,9 @@ class _Counts:
         acc[1] += iu[1]
 
     def iou(self, key: tuple[str, str, str]) -> float:
-        i, u = self.c.get(key, [0, 0])
+        """Pooled IoU of ``key`` (1.0 when prediction and truth are both empty); a key no fit
+        recorded is an error, not a perfect score."""
+        i, u = self.c[key]
         return 1.0 if u == 0 else i / u
 
 

@@ -14,11 +14,16 @@ optimised exactly as at run time (vertex-aligned :class:`FeatureGrid`, N(0, 0.01
 zero —, Adam lr 0.1, BCE on sigma(10 logit)). A slot's grid is re-initialised over a fresh crop
 after ``grid_life`` of its own updates, so the decoder keeps seeing grids at every stage of a fit
 (early ones matter most: mapping gets a few dozen iterations per keyframe). The slots' lifetimes
-are staggered. For the fine level each new slot first fits its mid grid alone with the frozen mid
-decoder for ``mid_warmup`` steps, as mapping does (paper Sec. 3.4, staged optimisation), then mid
+are staggered: the first grid of slot k starts at age k * grid_life / slots, so it lives that
+much shorter. For the fine level a slot's grid first fits its mid grid alone with the frozen mid
+decoder until its age reaches ``mid_warmup``, as mapping does (paper Sec. 3.4, staged optimisation), then mid
 + fine together while the fine decoder learns, with the same optimiser: the mid features keep
 their Adam moments and the fine ones start theirs, as in run-time mapping, where one Adam spans
-the stages (:func:`nicepipe.pipeline.mapping.map_window`). A fresh optimiser there would move
+the stages (:func:`nicepipe.pipeline.mapping.map_window`). Because the stagger is an age, the
+first grids of the slots that start at or past ``mid_warmup`` skip the warm-up (default recipe:
+life 600, warm-up 200, 8 slots; slots 3-7, 1125 of the 6000 fine steps), and slots 1-2 warm up
+for 125 and 50 steps; the shipped fine decoder was trained so, and later grids all warm up in
+full. A fresh optimiser there would move
 every converged mid feature by about its learning rate on its first step; the sparse recipe's
 weights (shipped until session 7) were trained that way (``fresh_fine_optimizer``, kept so that
 ``pretrain --recipe sparse`` reproduces them).
@@ -52,6 +57,7 @@ from torch import Tensor
 
 from nicepipe.decoder_pretrain.data import DataConfig, RoomPool, crop_labelled_points, seeded
 from nicepipe.decoder_pretrain.record import KEY_OPTIONAL
+from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import OccupancyDecoder
 from nicepipe.pipeline.grids import FeatureGrid
 
@@ -256,7 +262,8 @@ class FitPhase:
         for k, saved in enumerate(state["slots"]):
             slot = self._new_slot(k, int(saved["resets"]))  # the same crop and points: both follow from the seed
             if not torch.equal(slot.origin.cpu(), saved["origin"].cpu()):
-                raise ValueError("fitting-phase checkpoint does not match the room pool (another seed or pool?)")
+                raise NicepipeError("fitting-phase checkpoint does not match the room pool (made by another code version, "
+                                    "seed or pool); delete it to start the phase again")
             slot.age = int(saved["age"])
             for name, grid in slot.grids.items():
                 grid.load_state_dict(saved["grids"][name])

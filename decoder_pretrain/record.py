@@ -19,8 +19,9 @@ from nicepipe.atomic import write_text_atomic
 from nicepipe.errors import NicepipeError
 
 RECORD_NAME = "pretrain.json"
-PROVENANCE = ("command", "code_version", "torch", "torch_threads", "device", "machine")
-"""Top-level record keys that say how a run was made."""
+PROVENANCE = ("command", "code_version", "torch", "torch_threads", "device", "machine", "data", "encoder", "training_room_seeds")
+"""Top-level record keys that say how a run was made and on what data; each level entry carries
+its own copy, as the top level describes only the latest run."""
 
 KEY_OPTIONAL: dict[str, Any] = {"key": "optional"}
 """Field metadata for a settings field added after weights were shipped: :func:`settings_key`
@@ -55,15 +56,21 @@ def _field_default(f: dataclasses.Field) -> Any:
     raise TypeError(f"settings field {f.name!r} is marked KEY_OPTIONAL but has no default")
 
 
+PACKAGE_SOURCES = ("_nicepipe", "pipeline", "datasets", "decoder_pretrain", "tools", "configs")
+"""The checkout's folders of package code: an edit to any of them (the training rooms come from
+``datasets/``, the threads' settings from ``_nicepipe/``) marks a recorded version ``-dirty``;
+``decoders/``, which pretraining itself writes, is left out."""
+
+
 def code_version(start: Path | None = None) -> str | None:
     """``git rev-parse HEAD`` of the checkout holding this code (None outside a git checkout),
-    with ``-dirty`` appended when tracked files of the package differ from HEAD."""
+    with ``-dirty`` appended when tracked files of the package (:data:`PACKAGE_SOURCES`) differ from HEAD."""
     here = start or Path(__file__).resolve().parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
         if head.returncode != 0:
             return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "decoder_pretrain", "pipeline/decoders.py", "pipeline/grids.py"],
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", *PACKAGE_SOURCES],
                                cwd=here.parent, capture_output=True, text=True, timeout=10)
         return head.stdout.strip() + ("-dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):

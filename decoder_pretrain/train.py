@@ -10,9 +10,12 @@ sigma(10 * logit) of labelled query points. Three things make the result usable 
 * **The runtime lookup.** Features reach the decoder through ``FeatureGrid.corners`` +
   ``embedding_bag`` (vertex-aligned grid, border clamp), the same interpolation a scene uses.
 * **Fine = residual.** The fine decoder takes [mid feature, fine feature] and its output is added
-  to the logit of the *frozen* trained mid encoder + decoder. The zero-residual regulariser
-  penalises |f²(p, [φ¹, 0])| on random points and mid features, so that a fine grid initialised
-  to zero at run time changes nothing until mapping writes into it (paper Sec. 3.1).
+  to the logit of the *frozen* trained mid encoder + decoder, and a fine grid initialised to zero
+  at run time must change nothing until mapping writes into it (paper Sec. 3.1). By default
+  (``residual="exact"``) that holds exactly: after every step the weights are projected so that
+  the residual of a zero fine feature is 0 (:func:`project_exact_residual`);
+  with ``residual="regularised"`` the paper's zero-residual regulariser penalises
+  |f²(p, [φ¹, 0])| on random points and mid features instead (``reg_weight``, unused otherwise).
 
 Training is deterministic for a seed: each iteration's batch comes from a generator seeded with
 (seed, level, iteration), parameters are initialised from seeded generators, and a checkpoint
@@ -42,6 +45,7 @@ from nicepipe.decoder_pretrain.data import (
     CropSpec,
     DataConfig,
     RoomPool,
+    check_seed,
     held_out_room_seeds,
     sample_batch,
     seeded,
@@ -49,7 +53,7 @@ from nicepipe.decoder_pretrain.data import (
 )
 from nicepipe.decoder_pretrain.encoder import EncoderConfig, PointCloudEncoder, grid_table
 from nicepipe.decoder_pretrain.fit_phase import FitPhase, FitPhaseSettings
-from nicepipe.decoder_pretrain.record import KEY_OPTIONAL, PROVENANCE, code_version, command_line, settings_key, update_record
+from nicepipe.decoder_pretrain.record import KEY_OPTIONAL, PROVENANCE, code_version, command_line, read_record, settings_key, update_record
 from nicepipe.decoder_pretrain.speed_phase import SpeedPhase, SpeedPhaseSettings
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import (
@@ -230,6 +234,9 @@ class TrainConfig:
     """Held-out IoU every this many steps (and at the end)."""
     checkpoint_every: int = 250
     """Checkpoint every this many steps (and at the end)."""
+
+    def __post_init__(self) -> None:
+        check_seed(self.seed)  # before the CLI creates the seed's checkpoint folder
 
     def with_iterations(self, iterations: int) -> "TrainConfig":
         if iterations <= 0:
@@ -494,7 +501,10 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
     start, losses = 0, []
     if resume and path.is_file():
         payload = _load_checkpoint(path, level, config)
-        phase.load_state_dict(payload["phase"])
+        try:
+            phase.load_state_dict(payload["phase"])
+        except NicepipeError as exc:
+            raise NicepipeError(f"pretrain checkpoint {path}: {exc}") from None
         start, losses = int(payload["iteration"]), list(payload["losses"])
     bar = progress(range(start, fit.steps), total=fit.steps - start, desc=f"pretrain {level} (grid fitting)", unit="step")
     fit_iou = float("nan")
@@ -561,7 +571,12 @@ def _save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
         torch.save(payload, tmp)
 
 
-def _load_checkpoint(path: Path, level: str, config: TrainConfig) -> dict[str, Any]:
+RESUME_REMEDY = "delete it or run without --resume"
+
+
+def _load_checkpoint(path: Path, level: str, config: TrainConfig, remedy: str = RESUME_REMEDY) -> dict[str, Any]:
+    """The checkpoint at ``path`` if it is ``level``'s and was made with ``config``'s settings;
+    else an error that ends with ``remedy`` (what the caller's user can do about it)."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means a broken file
@@ -571,9 +586,23 @@ def _load_checkpoint(path: Path, level: str, config: TrainConfig) -> dict[str, A
     saved, now = payload.get("config", {}), _level_key(config, level)
     if saved != now:
         diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-        raise NicepipeError(f"pretrain checkpoint {path} was made with other settings ({', '.join(diff)} differ); "
-                            "delete it or run without --resume")
+        raise NicepipeError(f"pretrain checkpoint {path} was made with other settings ({', '.join(diff)} differ); {remedy}")
     return payload
+
+
+def phase_checkpoint_paths(checkpoint_dir: Path, level: str) -> list[Path]:
+    """The checkpoints of ``level``'s phases (encoder, grid fitting, fitting speed) that ``--resume`` reads."""
+    return [checkpoint_path(checkpoint_dir, level), Path(checkpoint_dir) / f"{level}.fit.ckpt", Path(checkpoint_dir) / f"{level}.speed.ckpt"]
+
+
+def check_resumable(levels: list[str], config: TrainConfig, checkpoint_dir: Path) -> None:
+    """Refuse, before any level trains, a checkpoint of the requested levels that ``--resume``
+    would refuse later: otherwise a stale fine checkpoint is found only after the coarse and
+    middle levels have trained (about half an hour) and replaced their weights."""
+    for level in levels:
+        for path in phase_checkpoint_paths(checkpoint_dir, level):
+            if path.is_file():
+                _load_checkpoint(path, level, config)
 
 
 def middle_checkpoint_can_be_remade(checkpoint_dir: Path, out_dir: Path, config: TrainConfig) -> bool:
@@ -623,7 +652,8 @@ def load_frozen_middle(checkpoint_dir: Path, out_dir: Path, config: TrainConfig,
             f"the fine level needs the trained middle level: {path} not found (run `nicepipe pretrain --level middle` first)"
             + _why_middle_pt_was_not_used(Path(out_dir), config)
         )
-    payload = _load_checkpoint(path, "middle", config)
+    payload = _load_checkpoint(path, "middle", config, remedy="retrain the middle level (`nicepipe pretrain --level middle`), "
+                               "or delete the checkpoint so that a middle.pt made with these settings can remake it")
     settings = config.levels["middle"]
     if payload["iteration"] != settings.iterations:
         raise NicepipeError(f"middle checkpoint {path} stopped at step {payload['iteration']} of {settings.iterations}; finish it with --level middle --resume")
@@ -805,6 +835,9 @@ def pretrain(
     order = [lvl for lvl in OCCUPANCY_LEVELS if lvl in levels]
     if not order or len(order) != len(set(levels)):
         raise NicepipeError(f"pretrain levels must be among {OCCUPANCY_LEVELS}, got {levels}")
+    read_record(out_dir)  # a broken record fails now, not after the first level has replaced its weights
+    if resume:
+        check_resumable(order, config, checkpoint_dir)
     fine_alone = "fine" in order and "middle" not in order
     remake_middle = fine_alone and middle_checkpoint_can_be_remade(checkpoint_dir, out_dir, config)
     if fine_alone and not remake_middle:

@@ -3,8 +3,8 @@ procedural rooms and write ``<out>/<level>.pt`` plus the ``pretrain.json`` recor
 
 Calls :func:`nicepipe.decoder_pretrain.train.pretrain`. Default ``--out``: the checkout's
 ``decoders/`` folder (the shipped weights) when run from a git checkout, else
-``<workspace>/decoders``. Checkpoints go to ``<workspace>/pretrain/checkpoints`` so that the
-weights folder holds only what ships.
+``<workspace>/decoders``. Checkpoints go to ``<workspace>/pretrain/checkpoints/seed<N>`` so that
+the weights folder holds only what ships.
 """
 
 from __future__ import annotations
@@ -22,10 +22,24 @@ def default_out_dir(workspace: Path) -> Path:
     return root / "decoders" if root is not None else workspace / "decoders"
 
 
+def check_default_out(out: Path | None, workspace: Path, changed: list[str]) -> None:
+    """The checkout's ``decoders/`` is the default ``--out`` only for the settings that made the
+    shipped weights: a smoke run with ``--iters 2`` must not replace them unasked."""
+    from nicepipe.decoder_pretrain.record import repository_root
+    from nicepipe.errors import NicepipeError
+
+    if out is None and changed and repository_root() is not None:
+        shipped = default_out_dir(workspace)
+        raise NicepipeError(f"{' '.join(changed)} would replace the shipped weights in {shipped}; "
+                            f"pass --out DIR (--out {shipped} to replace them)")
+
+
 @click.command()
 @click.option("--level", type=click.Choice(["coarse", "middle", "fine", "all"]), default="all", show_default=True,
               help="Which decoder to train; the fine level needs a trained middle level.")
-@click.option("--iters", type=int, default=None, help="Steps per level (default: each level's shipped setting).")
+@click.option("--iters", type=int, default=None,
+              help="Steps of each phase of each level: encoder steps, grid-fitting steps and fitting-speed updates "
+                   "(default: each level's shipped setting).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Weights folder (default: the checkout's decoders/, else <workspace>/decoders).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Run seed (rooms, batches, initialisation).")
@@ -52,6 +66,9 @@ def pretrain(obj, level, iters, out, seed, resume, rooms, threads, recipe) -> No
     from nicepipe.pipeline.workspace import ensure_writable_dir
 
     check_threads(threads)
+    changed = [f"--{name} {value}" for name, value, default in (("iters", iters, None), ("rooms", rooms, None), ("seed", seed, 0), ("recipe", recipe, "held-out"))
+               if value != default]
+    check_default_out(out, obj.workspace, changed)
     torch.set_num_threads(threads if threads is not None else max(1, min(2, os.cpu_count() or 1)))
     config = TrainConfig(seed=seed, levels=RECIPES[recipe]())
     if iters is not None:

@@ -97,6 +97,21 @@ def test_baseline_draws_are_other_random_sets_and_leave_the_protocol_figures(tmp
         evaluate_decoders(folder, TINY, baseline_draws=0)
 
 
+def test_the_short_budget_must_be_shorter_than_the_standard_one():
+    """Equal budgets recorded only one of them, and the other's IoU read as a perfect 1.0."""
+    from dataclasses import replace
+
+    from nicepipe.decoder_pretrain.evaluate import _Counts
+
+    with pytest.raises(NicepipeError, match="short_iters < standard_iters, got 15, 15"):
+        replace(TINY, short_iters=15)
+    counts = _Counts()
+    counts.add(("pretrained", "middle", "standard/uniform"), (0, 0))
+    assert counts.iou(("pretrained", "middle", "standard/uniform")) == 1.0  # both empty: a perfect score
+    with pytest.raises(KeyError):
+        counts.iou(("pretrained", "middle", "short/uniform"))
+
+
 def test_a_zero_fine_decoder_scores_exactly_the_mid_alone_reference(tmp_path):
     """Known answer for the fine stage's reference: with a residual that is exactly zero the fine
     features get no gradient, so mid + fine is the mid alone with the same batches."""
@@ -132,7 +147,7 @@ def test_mapping_rate_reference_at_the_protocol_rate_is_the_fine_stage(tmp_path)
 
 def test_other_decoders_give_other_numbers_and_fitting_improves(tmp_path):
     folder = _save(random_decoders(123), tmp_path)
-    short = evaluate_decoders(folder, replace(TINY, standard_iters=5))
+    short = evaluate_decoders(folder, replace(TINY, short_iters=2, standard_iters=5))
     longer = evaluate_decoders(folder, replace(TINY, standard_iters=40))
     mid_s, mid_l = short["levels"]["middle"], longer["levels"]["middle"]
     assert mid_s["iou"] != mid_s["iou_random"]

@@ -174,6 +174,82 @@ def test_resume_refuses_other_settings(pools, tmp_path):
         _train("coarse", tiny_config(3), pools, tmp_path, resume=True)
 
 
+def test_resume_checks_every_requested_levels_checkpoints_before_any_level_trains(tmp_path):
+    """A stale middle checkpoint with ``--level all --resume`` was found only after the coarse
+    level had trained and replaced coarse.pt; now nothing is written."""
+    ckpt = tmp_path / "ckpt"
+    pretrain(["middle"], tiny_config(2), tmp_path / "first", ckpt)
+    out = tmp_path / "out"
+    with pytest.raises(NicepipeError, match=r"middle\.ckpt was made with other settings .*delete it or run without --resume"):
+        pretrain(["coarse", "middle"], tiny_config(3), out, ckpt, resume=True)
+    assert not (out / "coarse.pt").exists() and not (out / "pretrain.json").exists()
+
+
+def test_a_broken_record_fails_before_the_first_level_replaces_its_weights(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "pretrain.json").write_text("{broken")
+    with pytest.raises(NicepipeError, match=r"pretrain record .*pretrain\.json is not readable JSON"):
+        pretrain(["coarse"], tiny_config(2), out, tmp_path / "ckpt")
+    assert not (out / "coarse.pt").exists()
+
+
+def test_a_stale_middle_checkpoint_for_the_fine_level_names_a_remedy_that_applies(tmp_path):
+    """``--level fine`` has no ``--resume`` to leave out: the message says what does help."""
+    out, ckpt = tmp_path / "out", tmp_path / "ckpt"
+    pretrain(["middle"], tiny_config(2), out, ckpt)
+    with pytest.raises(NicepipeError, match="other settings") as err:
+        load_frozen_middle(ckpt, out, tiny_config(3))
+    assert "retrain the middle level" in str(err.value) and "--resume" not in str(err.value)
+
+
+def test_a_fitting_checkpoint_of_another_pool_is_a_clear_error(pools, tmp_path):
+    cfg = tiny_config(2, fit_steps=4)
+    assert _train("middle", cfg, pools, tmp_path, stop_after=3) is None  # inside the grid-fitting phase
+    path = tmp_path / "ckpt" / "middle.fit.ckpt"
+    payload = torch.load(path, weights_only=False)
+    payload["phase"]["slots"][0]["origin"] = payload["phase"]["slots"][0]["origin"] + 1.0
+    torch.save(payload, path)
+    with pytest.raises(NicepipeError, match=r"middle\.fit\.ckpt: fitting-phase checkpoint does not match the room pool"):
+        _train("middle", cfg, pools, tmp_path, resume=True)
+
+
+def test_seed_out_of_range_is_refused_before_any_folder_is_made(nicepipe, workspace, tmp_path):
+    with pytest.raises(NicepipeError, match=r"pretrain seed must be in \[0, 100000\), got 100000"):
+        TrainConfig(seed=100_000)
+    r = nicepipe("pretrain", "--level", "fine", "--seed", "100000", "--out", tmp_path / "weights")
+    assert r.exit_code == 1 and "seed must be in [0, 100000), got 100000" in r.stderr
+    assert not (tmp_path / "weights").exists() and not (workspace / "pretrain").exists()
+
+
+def test_other_settings_need_an_explicit_out_in_a_checkout(nicepipe, workspace):
+    """In a checkout the default ``--out`` is the shipped decoders/: only the shipped settings may
+    write there without being asked."""
+    from nicepipe.decoder_pretrain.record import repository_root
+
+    if repository_root() is None:
+        pytest.skip("not a checkout: the default --out is the workspace's decoders/")
+    shipped = {p.name: p.stat().st_mtime_ns for p in default_weights_dir().iterdir()}
+    for args, named in ((("--iters", "2"), "--iters 2"), (("--level", "coarse", "--recipe", "sparse"), "--recipe sparse"),
+                        (("--seed", "3", "--rooms", "1"), "--rooms 1 --seed 3")):
+        r = nicepipe("pretrain", *args)
+        assert r.exit_code == 1 and f"{named} would replace the shipped weights in" in r.stderr and "pass --out DIR" in r.stderr, r.stderr
+    assert {p.name: p.stat().st_mtime_ns for p in default_weights_dir().iterdir()} == shipped
+
+
+def test_code_version_watches_every_package_folder():
+    """The recorded version is ``-dirty`` after an edit anywhere in the package's code (the
+    training rooms come from datasets/), not only in decoder_pretrain/."""
+    import tomllib
+
+    from nicepipe.decoder_pretrain.record import PACKAGE_SOURCES
+
+    root = Path(__file__).resolve().parents[2]
+    mapped = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].values()
+    folders = {Path(d).parts[0] for d in mapped} - {"decoders"}
+    assert folders <= set(PACKAGE_SOURCES) and "decoders" not in PACKAGE_SOURCES
+
+
 def test_shipped_weights_carry_the_default_recipes_config_key():
     """``load_frozen_middle`` compares these keys: a settings change that alters them (a new field
     not marked KEY_OPTIONAL) would make the shipped middle.pt unusable for ``--level fine``."""
@@ -295,6 +371,8 @@ def test_cli_pretrain_all_tiny(nicepipe, tmp_path):
     assert "code_version" in record
     assert record["machine"]["torch_threads"] == 1 and record["machine"]["cpu_capability"]  # where it ran (figures are per CPU)
     assert all(record["levels"][lvl]["command"] == record["command"] for lvl in record["levels"])
+    for key in ("data", "encoder", "training_room_seeds"):  # per level: a later single-level run rewrites the top level
+        assert all(record["levels"][lvl][key] == record[key] for lvl in record["levels"]), key
     assert "fitting-speed" not in r.stdout  # the default recipe has no coarse speed phase
     bad = nicepipe("pretrain", "--level", "fine", "--iters", "2", "--rooms", "1", "--out", tmp_path / "empty", "--seed", "7")
     assert bad.exit_code == 1 and "--level middle" in bad.stderr
@@ -324,21 +402,22 @@ def test_a_later_level_run_leaves_the_other_levels_their_provenance(tmp_path):
     the levels it did not train keep the command and machine they were made with."""
     from nicepipe.decoder_pretrain.record import update_record
 
-    old = {"command": "nicepipe pretrain --level all", "machine": {"cpu": "A"}, "seed": 0}
+    old = {"command": "nicepipe pretrain --level all", "machine": {"cpu": "A"}, "seed": 0, "data": {"pool_rooms": 32}}
     for level in ("coarse", "middle", "fine"):
         update_record(tmp_path, level, {"iterations": 1}, old)
     # records written before level entries carried provenance: strip it from the entries
     record = json.loads((tmp_path / "pretrain.json").read_text())
     for entry in record["levels"].values():
-        entry.pop("command", None), entry.pop("machine", None)
+        entry.pop("command", None), entry.pop("machine", None), entry.pop("data", None)
     (tmp_path / "pretrain.json").write_text(json.dumps(record))
-    new = {"command": "nicepipe pretrain --level coarse", "machine": {"cpu": "B"}, "seed": 0}
-    update_record(tmp_path, "coarse", {"iterations": 2, "command": new["command"], "machine": new["machine"]}, new)
+    new = {"command": "nicepipe pretrain --level coarse", "machine": {"cpu": "B"}, "seed": 0, "data": {"pool_rooms": 8}}
+    update_record(tmp_path, "coarse", {"iterations": 2, "command": new["command"], "machine": new["machine"], "data": new["data"]}, new)
     record = json.loads((tmp_path / "pretrain.json").read_text())
     assert record["command"] == new["command"] and record["machine"] == {"cpu": "B"}
     assert record["levels"]["coarse"]["command"] == new["command"]
     assert record["levels"]["middle"]["command"] == record["levels"]["fine"]["command"] == old["command"]
     assert record["levels"]["middle"]["machine"] == {"cpu": "A"}
+    assert record["data"] == {"pool_rooms": 8} and record["levels"]["middle"]["data"] == {"pool_rooms": 32}
 
 
 def test_provenance_an_old_record_never_held_stays_unrecorded_through_later_runs(tmp_path):
