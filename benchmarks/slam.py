@@ -12,6 +12,11 @@ run's ``log.jsonl``; first frame excluded), the wall time per frame, the peak me
 RMSE against the ground truth. The last line is a JSON object with ``tracking_ms``,
 ``mapping_ms``, ``frame_s``, ``peak_mb`` and ``ate_cm``.
 
+The ATE is one run seed's (the config's, 0; ``--set seed=N`` for another), and on this sequence
+it is one draw of a wide spread: in session 29 (1 thread) run seeds 0-3 ended at 10.53, 4.32,
+12.26 and 8.65 cm, so compare ATEs over several seeds, not one (README, "Status of the SLAM
+stage"). The timings barely move with the seed.
+
 Usage: ``python benchmarks/slam.py [--frames N] [--first-iters N] [--threads T] [--device cuda] [--set KEY=VALUE ...]``
 """
 

@@ -53,10 +53,12 @@ def occupancy_volume(
     """Occupancy on a regular grid over the bound: (volume (X, Y, Z), origin (3,), spacing, predicted mask)."""
     bound = scene.bound.cpu().numpy().astype(np.float64)
     extent = bound[1] - bound[0]
-    spacing = settings.voxel_size or float(extent.max() / (settings.resolution - 1))
-    if spacing <= 0:
+    spacing = settings.voxel_size if settings.voxel_size is not None else float(extent.max() / (settings.resolution - 1))
+    if not spacing > 0:
         raise NicepipeError(f"mesh voxel size must be positive, got {spacing}")
-    counts = np.floor(extent / spacing).astype(int) + 1
+    # the tolerance keeps the plane at the upper bound that rounding puts a hair past it
+    # (extent / spacing = 254.99999 along the longest side for 11 % of 0.32 m-divisible bounds)
+    counts = np.floor(extent / spacing + 1e-6).astype(int) + 1
     if counts.prod() > 600**3:
         raise NicepipeError(f"mesh grid of {counts.tolist()} points is too large; lower --resolution")
     axes = [bound[0, a] + spacing * np.arange(counts[a]) for a in range(3)]
@@ -106,6 +108,10 @@ def extract_mesh(scene: SceneModel, observed: ObservedSpace | None, settings: Me
     if volume.max() < 0.5 or volume.min() > 0.5:
         raise NicepipeError("the occupancy field has no surface inside the bound (nothing observed, or the run diverged)")
     verts, faces, _, _ = measure.marching_cubes(volume, level=0.5, spacing=(spacing,) * 3)
+    # scikit-image winds its triangles facing the higher values (into the occupied material);
+    # reversed, the faces and Open3D's vertex normals point out into free space, as a viewer
+    # and the TSDF baseline's mesh expect
+    faces = faces[:, ::-1]
     verts = verts + origin
     device = scene.device
     colours = []
