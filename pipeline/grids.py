@@ -51,8 +51,8 @@ def divisible_bound(bound: Tensor, divisor: float) -> Tensor:
     """Grow the upper corner so every side is a whole multiple of ``divisor`` (reference code makes
     the bound divisible by the mid voxel, 0.32 m, so that every level's vertices line up).
 
-    The reference code rounds down, which can cut off geometry; nicepipe rounds up (a side already
-    divisible within 1e-4 voxels is kept).
+    The reference code also rounds up, but truncates the voxel count and adds one, so a side that
+    is already divisible grows by a whole voxel; nicepipe keeps a side divisible within 1e-4 voxels.
     """
     b = check_bound(bound)
     extent = b[1] - b[0]
@@ -63,7 +63,9 @@ def divisible_bound(bound: Tensor, divisor: float) -> Tensor:
 
 
 def enlarged_bound(bound: Tensor, factor: float) -> Tensor:
-    """The bound scaled by ``factor`` about its centre (reference code ``coarse_bound_enlarge``)."""
+    """The bound scaled by ``factor`` about its centre (the reference code's ``coarse_bound_enlarge``
+    multiplies the bound itself, which scales it about the world origin: for a scene far from the
+    origin its coarse grid is shifted off the scene; about the centre it covers the scene evenly)."""
     b = check_bound(bound)
     centre = 0.5 * (b[0] + b[1])
     half = 0.5 * (b[1] - b[0]) * factor
@@ -208,7 +210,8 @@ class FeatureGrid(nn.Module):
         """
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"grid lookup: points must be (N, 3), got {tuple(points.shape)}")
-        g = (points - self.origin) / self.voxel_size  # (N, 3) in vertex units
+        # in the table's precision: float64 points would give float64 weights, which embedding_bag refuses
+        g = (points.to(self.origin.dtype) - self.origin) / self.voxel_size  # (N, 3) in vertex units
         g = torch.minimum(g.clamp(min=0.0), self._max_index)
         base = torch.minimum(g.detach().floor(), self._max_index - 1).to(torch.int64)  # (N, 3), the cell's low corner
         f = g - base  # (N, 3) in [0, 1]
@@ -300,7 +303,8 @@ class SceneGrids(nn.Module):
     """The four grids of NICE-SLAM: coarse, middle, fine geometry and colour (paper Sec. 3.1).
 
     ``bound`` is made divisible by ``bound_divisible`` (default: the mid voxel size) and the coarse
-    grid covers it enlarged by ``coarse_bound_enlarge`` about its centre (reference code), so that
+    grid covers it enlarged by ``coarse_bound_enlarge`` about its centre (the reference code scales
+    about the world origin: :func:`enlarged_bound`), so that
     the coarse level can predict geometry just outside the observed scene. Initialisation follows
     the paper: coarse, mid and colour N(0, std^2), fine zero (the fine decoder was pretrained to
     give a zero residual for a zero feature).

@@ -180,9 +180,9 @@ def map_window(
         if it == 0:
             loss_first = value
         loss_last = value
-    scene.requires_grad_(False)
-    if frustum is not None:
+    if frustum is not None:  # before freezing: writing the rows back makes the whole table trainable
         grids.set_trainable({level: None for level in frustum})
+    scene.requires_grad_(False)
     new_poses = {idx: np.array(c2w, dtype=np.float64) for idx, c2w in window_poses.items()}
     with torch.no_grad():
         for idx, p in pose_params.items():

@@ -2,7 +2,8 @@
 
 Per ray: ``n_stratified`` samples between near and far, plus ``n_importance`` samples uniformly
 in [0.95 D, 1.05 D] around the sensor depth D where D > 0. Reference-code rules: near = 0.01 D
-when a depth is given (0.01 m without depth), far = min(exit of the scene bound + 1 cm,
+when the batch has depth (so 0 for a ray with D = 0 in it; 0.01 m in a batch without depth),
+far = min(exit of the scene bound + 1 cm,
 1.2 x the batch's largest depth); rays with D = 0 in a batch with depth get their extra samples
 spread from 0.001 to the batch's largest depth, so every ray has the same sample count.
 

@@ -47,7 +47,8 @@ class SceneConfig:
     channels: int = 32
     """Feature channels per grid vertex."""
     coarse_bound_enlarge: float = 2.0
-    """The coarse grid covers the scene bound scaled by this about its centre (reference code)."""
+    """The coarse grid covers the scene bound scaled by this about its centre (the reference code
+    scales about the world origin; ``grids.enlarged_bound``)."""
     bound_divisible: float | None = None
     """The scene bound is grown to a multiple of this (metres); None: the mid voxel size."""
     init_std: float = 0.01

@@ -177,3 +177,11 @@ def test_bounds_helpers_and_scene_grids_initialisation():
     rows, w = grids.fine.corners(pts)  # unpacked corners, e.g. to look up a subset
     assert torch.equal(grids.fine.lookup(rows[:10], w[:10]), grids.fine.interpolate(pts[:10]))
     assert torch.equal(feats["middle"], grids.middle.interpolate(pts))
+
+
+def test_float64_points_look_up_the_float32_table():
+    """Rays built from a float64 c2w give float64 points; the lookup answers them in float32."""
+    grid = FeatureGrid(torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]), 0.25, channels=4, generator=torch.Generator().manual_seed(0))
+    points = torch.rand(50, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    out = grid.interpolate(points)
+    assert out.dtype == torch.float32 and torch.equal(out, grid.interpolate(points.float()))

@@ -275,6 +275,8 @@ def test_frustum_selection_leaves_other_features_bit_identical(tmp_path):
         assert torch.equal(after[~mask], before[lvl][~mask]), lvl
         if lvl != "fine":  # the fine grid starts at zero and may stay there in 10 iterations
             assert not torch.equal(after[mask], before[lvl][mask]), lvl
+    # the scene leaves mapping frozen (writing the selected rows back used to make the tables trainable again)
+    assert not any(p.requires_grad for p in scene.parameters())
 
 
 def test_bad_input_is_one_clear_line(nicepipe, tmp_path, workspace):
