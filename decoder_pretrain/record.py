@@ -10,13 +10,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from nicepipe.atomic import write_text_atomic
 from nicepipe.errors import NicepipeError
+
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory locks; concurrent runs into one folder stay unguarded
+    fcntl = None
 
 RECORD_NAME = "pretrain.json"
 PROVENANCE = ("command", "code_version", "torch", "torch_threads", "device", "machine", "data", "encoder", "training_room_seeds")
@@ -126,6 +134,28 @@ def update_record(out_dir: Path, level: str, entry: dict[str, Any], common: dict
     next run would fill it from the top level, which by then describes that earlier ``--level``
     run, not the one that made the level (how session 7's middle and fine entries came to name
     session 21's machine)."""
+    with _record_lock(Path(out_dir)):
+        return _merge_record(out_dir, level, entry, common)
+
+
+@contextmanager
+def _record_lock(out_dir: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the weights folder: two single-level runs into one folder (on two
+    cores, a plausible pair) each read, change and rewrite the record, and without the lock the
+    later write drops the other's level entry. The folder itself is locked, so no lock file joins
+    the shipped weights."""
+    if fcntl is None:
+        yield
+        return
+    fd = os.open(out_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _merge_record(out_dir: Path, level: str, entry: dict[str, Any], common: dict[str, Any]) -> Path:
     record = read_record(out_dir)
     for other in record.get("levels", {}).values():
         for key in PROVENANCE:

@@ -420,6 +420,32 @@ def test_a_later_level_run_leaves_the_other_levels_their_provenance(tmp_path):
     assert record["data"] == {"pool_rooms": 8} and record["levels"]["middle"]["data"] == {"pool_rooms": 32}
 
 
+def test_two_runs_recording_at_once_keep_both_levels(tmp_path, monkeypatch):
+    """Each run reads, changes and rewrites pretrain.json; a slow read lets the two interleave,
+    and without the folder lock the later write dropped the other's level."""
+    import threading
+    import time
+
+    from nicepipe.decoder_pretrain import record
+
+    real_read = record.read_record
+
+    def slow_read(out_dir):  # noqa: ANN001, ANN202
+        data = real_read(out_dir)
+        time.sleep(0.3)
+        return data
+
+    monkeypatch.setattr(record, "read_record", slow_read)
+    runs = [threading.Thread(target=record.update_record, args=(tmp_path, level, {"iterations": 1}, {"seed": 0}))
+            for level in ("coarse", "middle")]
+    for run in runs:
+        run.start()
+    for run in runs:
+        run.join()
+    assert sorted(json.loads((tmp_path / "pretrain.json").read_text())["levels"]) == ["coarse", "middle"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pretrain.json"]  # no lock file beside the weights
+
+
 def test_provenance_an_old_record_never_held_stays_unrecorded_through_later_runs(tmp_path):
     """A record from before ``machine`` existed: two later ``--level coarse`` runs must not give the
     middle level the first of them's machine (the second used to copy it from the top level)."""
