@@ -10,6 +10,10 @@ so that they stay exact), and tracking is still run on every frame from the cons
 prediction of exact poses. Reported:
 
 - ``track_err_cm``: mean / median distance of the tracked pose from the ground truth;
+  ``track_err_deg``: mean / median angle between their orientations; ``turn_kept``: the
+  tracked rotation since the previous frame as a fraction of the true one, projected on the
+  true axis (mean over frames that turn more than 0.05°; 1 = follows the turn, below 1 = lags
+  it; tracking starts from the constant-velocity prediction, near the truth);
 - on pixels of every 3rd frame at its true pose: ``depth_err_cm``, the mean |rendered - measured|
   depth; ``width_cm``, the median distance along the ray over which the fine occupancy rises from
   0.1 to 0.9 around the measured surface; ``crossing_cm``, the median signed distance from the
@@ -22,7 +26,7 @@ With ``--out DIR``: ``profile.png`` (mean occupancy against distance from the su
 ``basin.png`` (mean normalised loss against the offset) and ``oracle_map.json``.
 The last line of output is the JSON object.
 
-Usage: ``python benchmarks/oracle_map.py [--decoders DIR] [--seed S] [--frames N] [--threads T] [--out DIR] [--set KEY=VALUE ...]``
+Usage: ``python benchmarks/oracle_map.py [--decoders DIR] [--seed S] [--frames N] [--size WxH] [--preset P] [--threads T] [--out DIR] [--set KEY=VALUE ...]``
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 
 from nicepipe.atomic import write_text_atomic  # noqa: E402
 from nicepipe.datasets.ingest import ingest  # noqa: E402
@@ -49,7 +54,6 @@ from nicepipe.pipeline.render import render_rays_with_field  # noqa: E402
 from nicepipe.pipeline.scheduler import Scheduler  # noqa: E402
 from nicepipe.pipeline.tracking import per_pixel_loss, tracking_field  # noqa: E402
 
-SIZE = (160, 120)
 PROFILE = np.linspace(-0.15, 0.15, 151)  # metres from the measured surface along the ray
 OFFSETS = np.linspace(-0.03, 0.03, 25)  # metres along each camera axis
 
@@ -63,13 +67,26 @@ class OracleScheduler(Scheduler):
     def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
         super().__init__(*args, **kwargs)
         self.tracking_errors: list[float] = []
+        self.rotation_errors: list[float] = []
+        self.turns_kept: list[float] = []
         OracleScheduler.last = self
 
     def _track(self, j, frame, rec):  # noqa: ANN001, ANN202
+        start = self._previous_truth(j)
         estimate = super()._track(j, frame, rec)
-        truth = self.seq.poses[self.frames[j]]
+        truth = np.asarray(self.seq.poses[self.frames[j]], dtype=np.float64)
         self.tracking_errors.append(float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3])))
+        self.rotation_errors.append(float(np.degrees(Rotation.from_matrix(truth[:3, :3].T @ estimate[:3, :3]).magnitude())))
+        if start is not None:
+            true_turn = Rotation.from_matrix(start[:3, :3].T @ truth[:3, :3]).as_rotvec()
+            if np.linalg.norm(true_turn) > np.radians(0.05):
+                kept = Rotation.from_matrix(start[:3, :3].T @ estimate[:3, :3]).as_rotvec()
+                self.turns_kept.append(float(kept @ true_turn / (true_turn @ true_turn)))
         return np.array(truth, dtype=np.float64)
+
+    def _previous_truth(self, j: int) -> np.ndarray | None:
+        """The previous frame's true pose (the pose the map holds for it)."""
+        return None if j == 0 else np.asarray(self.seq.poses[self.frames[j - 1]], dtype=np.float64)
 
 
 def map_profiles(sched: Scheduler, frames: list[int], pixels: int) -> dict[str, list]:
@@ -145,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--decoders", default=None, help="decoder folder (default: the shipped decoders)")
     parser.add_argument("--seed", type=int, default=0, help="synthetic room seed")
     parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--size", default="160x120", metavar="WxH", help="image size of the synthetic sequence")
+    parser.add_argument("--preset", default="test", choices=["paper", "cpu", "test"], help="run-config preset")
     parser.add_argument("--pixels", type=int, default=300, help="pixels per evaluated frame")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the test suite's 1 by default)")
     parser.add_argument("--out", type=Path, default=None, help="folder for the plots and the JSON")
@@ -152,15 +171,21 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.frames < 4:
         parser.error(f"--frames must be at least 4, got {args.frames}")
+    try:
+        size = tuple(int(x) for x in args.size.lower().split("x"))
+    except ValueError:
+        size = ()
+    if len(size) != 2 or min(size) < 16:
+        parser.error(f"--size must be WxH with both at least 16, got {args.size!r}")
     torch.set_num_threads(args.threads)
     overrides = ["mapping.lr_pose=0", *args.overrides] + ([f"decoders={args.decoders}"] if args.decoders else [])
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="nicepipe-oracle-") as tmp:
         ws = Path(tmp)
         raw = ws / "raw" / "room"
-        synthesize("replica", raw, n_frames=args.frames, size=SIZE, seed=args.seed)
+        synthesize("replica", raw, n_frames=args.frames, size=size, seed=args.seed)
         seq_path = ingest("replica", "room", workspace=ws, src=raw)
-        config = load_run_config("replica", "room", preset="test", overrides=overrides)
+        config = load_run_config("replica", "room", preset=args.preset, overrides=overrides)
         original = reconstruct_module.Scheduler
         reconstruct_module.Scheduler = OracleScheduler
         try:
@@ -170,8 +195,12 @@ def main(argv: list[str] | None = None) -> int:
         sched = OracleScheduler.last
         prof = map_profiles(sched, list(range(2, args.frames, 3)), args.pixels)
         errors = 100 * np.asarray(sched.tracking_errors)
+        angles = np.asarray(sched.rotation_errors)
+        kept = np.asarray(sched.turns_kept)
     results = {
         "track_err_cm": [round(float(errors.mean()), 3), round(float(np.median(errors)), 3)],
+        "track_err_deg": [round(float(angles.mean()), 3), round(float(np.median(angles)), 3)],
+        "turn_kept": round(float(kept.mean()), 3) if len(kept) else None,
         "depth_err_cm": round(100 * float(np.mean(prof["depth_err"])), 3),
         "width_cm": round(100 * float(np.median(prof["width"])), 2),
         "crossing_cm": round(100 * float(np.median(prof["crossing"])), 2),
@@ -181,12 +210,15 @@ def main(argv: list[str] | None = None) -> int:
         "decoders": args.decoders or "shipped",
         "seed": args.seed,
         "frames": args.frames,
+        "size": list(size),
+        "preset": args.preset,
         "threads": torch.get_num_threads(),
         "overrides": args.overrides,
         "wall_s": round(time.perf_counter() - start, 1),
     }
     print(
-        f"tracked from exact poses: {results['track_err_cm'][0]} cm mean ({results['track_err_cm'][1]} median); "
+        f"tracked from exact poses: {results['track_err_cm'][0]} cm mean ({results['track_err_cm'][1]} median), "
+        f"{results['track_err_deg'][0]} deg mean, turn kept {results['turn_kept']}; "
         f"depth at true poses {results['depth_err_cm']} cm off; surface 0.1-0.9 over {results['width_cm']} cm, "
         f"0.5 at {results['crossing_cm']} cm; basin minimum {results['basin_offset_mm']} mm off, "
         f"curvature {results['basin_curvature']}, {results['basin_bumps']} bumps",

@@ -36,6 +36,10 @@ def test_oracle_map_keeps_true_poses_and_reports(tmp_path: Path, capsys) -> None
     for key in ("depth_err_cm", "width_cm", "crossing_cm", "basin_offset_mm", "basin_curvature", "basin_bumps"):
         assert math.isfinite(result[key]), key
     assert result["track_err_cm"][0] > 0 and result["frames"] == 5
+    assert len(sched.rotation_errors) == 4 and result["track_err_deg"][0] > 0
+    # the tracked share of each true turn: 1 would follow it exactly; far off means a lost frame
+    assert result["turn_kept"] is not None and 0.5 < result["turn_kept"] < 1.5
+    assert result["size"] == [160, 120] and result["preset"] == "test"
     assert json.loads((tmp_path / "oracle_map.json").read_text()) == result
     for name in ("profile.png", "basin.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
