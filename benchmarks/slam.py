@@ -15,7 +15,8 @@ RMSE against the ground truth. The last line is a JSON object with ``tracking_ms
 The ATE is one run seed's (the config's, 0; ``--set seed=N`` for another), and on this sequence
 it is one draw of a wide spread: in session 29 (1 thread) run seeds 0-3 ended at 10.53, 4.32,
 12.26 and 8.65 cm, so compare ATEs over several seeds, not one (README, "Status of the SLAM
-stage"). The timings barely move with the seed.
+stage"). The timings barely move with the seed. With ``--set mapping.lr_middle=0.02`` (the cpu and
+test presets' mid-grid rate) seeds 0-3 end at 4.01, 2.47, 3.92 and 4.20 cm.
 
 Usage: ``python benchmarks/slam.py [--frames N] [--first-iters N] [--threads T] [--device cuda] [--set KEY=VALUE ...]``
 """
