@@ -253,7 +253,7 @@ def cull_mesh_file(
     mesh = subdivide_for_culling(mesh, max_edge) or mesh
     cams, cameras = culling_cameras(trajectory, sequence, ground_truth, max_dt=max_dt)
     with cams:
-        culled = cull_mesh(mesh, cams.camera, cams.poses_for(protocol), protocol=protocol, depth=cams.depth_for(protocol), tolerance=tolerance)
+        culled = cams.cull(mesh, protocol, tolerance=tolerance)
         n_poses = len(cams.poses_for(protocol))
     if len(culled.faces) == 0:
         raise NicepipeError(f"culling removed every face of {mesh_path}: no camera of {trajectory} sees it (wrong trajectory or sequence?)")

@@ -306,7 +306,6 @@ def evaluate_run(
     with Sequence(run.sequence) as seq:
         has_poses, dataset, scene = seq.has_poses, seq.dataset, seq.scene
     mesh, mesh_note = run_mesh(run.path, mesh_source)
-    mesh_file = mesh
     ground_truth: dict
     notes: dict[str, str] = {}
     with tempfile.TemporaryDirectory(prefix="nicepipe-eval-") as scratch:
@@ -348,14 +347,12 @@ def evaluate_run(
     for group, reason in notes.items():
         if group in result["unavailable"]:
             result["unavailable"][group] = reason
-    if result["inputs"]["gt_mesh"] is not None:  # the files given, not the aligned/subdivided scratch copies
+    if result["inputs"]["gt_mesh"] is not None:  # the files given, not the aligned scratch copy
         result["inputs"]["gt_mesh"] = ground_truth["mesh"]
-    if result["inputs"]["mesh"] is not None:
-        result["inputs"]["mesh"] = str(mesh_file)
     result["ground_truth"] = ground_truth
     result["run"] = {
         "folder": str(run.path), "name": run.name, "sequence": str(run.sequence), "dataset": dataset, "scene": scene,
-        "frames": len(run.frames), "mesh_source": mesh_source, "mesh": None if mesh_file is None else str(mesh_file), "mesh_choice": mesh_note,
+        "frames": len(run.frames), "mesh_source": mesh_source, "mesh": None if mesh is None else str(mesh), "mesh_choice": mesh_note,
     }
     out = Path(out_dir) if out_dir is not None else run.path / eval_dir_name(mesh_source, reference)
     ensure_writable_dir(out)
