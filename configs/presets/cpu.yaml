@@ -4,8 +4,8 @@
 # 1.96 cm with lm, 6.58 cm with adam at lr 3e-3; with it, 1.06 cm with lm). The mid-grid rate
 # suits nicepipe's pretrained decoders (see test.yaml).
 # A keyframe every 10 frames, not the paper's 50: on 100-frame synthetic rooms 50 kept the
-# hardest static room on track but was worse in every room with a moving object and on the demo's
-# 30 frames (README, "Status of the SLAM stage", session 30).
+# hardest static room on track and tied on the others (also over 300 frames), but was worse in
+# every room with a moving object and on the demo's 30 frames (README, "Status of the SLAM stage", session 30).
 all:
   tracking: {optimizer: lm, iters: 10, pixels: 200}
   mapping: {iters: 30, first_iters: 300, pixels: 1000, keyframe_every: 10, lr_middle: 0.02}
