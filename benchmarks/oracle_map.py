@@ -47,7 +47,9 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from nicepipe.atomic import write_text_atomic  # noqa: E402
 from nicepipe.datasets.ingest import ingest  # noqa: E402
 from nicepipe.datasets.layout_writers import synthesize  # noqa: E402
+from nicepipe.errors import NicepipeError  # noqa: E402
 from nicepipe.pipeline import reconstruct as reconstruct_module  # noqa: E402
+from nicepipe.pipeline.commands.synth import parse_size  # noqa: E402
 from nicepipe.pipeline.config import load_run_config  # noqa: E402
 from nicepipe.pipeline.pixels import frame_rays, sample_pixels  # noqa: E402
 from nicepipe.pipeline.render import render_rays_with_field  # noqa: E402
@@ -172,10 +174,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames < 4:
         parser.error(f"--frames must be at least 4, got {args.frames}")
     try:
-        size = tuple(int(x) for x in args.size.lower().split("x"))
-    except ValueError:
-        size = ()
-    if len(size) != 2 or min(size) < 16:
+        size = parse_size(args.size)
+    except NicepipeError as exc:
+        parser.error(str(exc))
+    if min(size) < 16:
         parser.error(f"--size must be WxH with both at least 16, got {args.size!r}")
     torch.set_num_threads(args.threads)
     overrides = ["mapping.lr_pose=0", *args.overrides] + ([f"decoders={args.decoders}"] if args.decoders else [])
