@@ -79,19 +79,6 @@ class DemoResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def mesh_run(run_dir: Path, resolution: int, device: str = "cpu") -> Path:
-    """``nicepipe mesh RUN --resolution R`` as a call: the run's final model -> ``<run>/mesh.ply``."""
-    from nicepipe.pipeline.run_folder import load_run
-    from nicepipe.tools.mesh_sampling import save_open3d_mesh
-    from nicepipe.tools.meshing import MeshSettings, extract_mesh
-
-    loaded = load_run(run_dir, device)
-    mesh = extract_mesh(loaded.scene, loaded.observed, MeshSettings(resolution=resolution))
-    out = Path(run_dir) / "mesh.ply"
-    save_open3d_mesh(mesh, out)
-    return out
-
-
 def run_demo(
     workspace: Path,
     settings: DemoSettings = FULL,
@@ -107,6 +94,7 @@ def run_demo(
     from nicepipe.pipeline.config import load_run_config
     from nicepipe.pipeline.reconstruct import default_run_name, reconstruct
     from nicepipe.tools.baseline import tsdf_baseline
+    from nicepipe.tools.meshing import MeshSettings, mesh_run
     from nicepipe.tools.run_evaluation import cull_run, evaluate_run
 
     workspace = Path(workspace)
@@ -137,7 +125,7 @@ def run_demo(
         run_dir = runs_root / default_run_name(seq, runs_root)
     summary = reconstruct(seq_path, run_dir, config)
     lap("reconstruct", f"{run_dir}: {summary.frames} frames, preset {settings.preset}")
-    mesh = mesh_run(run_dir, settings.mesh_resolution, device)
+    mesh, _ = mesh_run(run_dir, MeshSettings(resolution=settings.mesh_resolution), device=device)
     lap("mesh", f"{mesh} (resolution {settings.mesh_resolution})")
     culled = cull_run(run_dir)
     lap("cull", f"{culled['out']}: {culled['faces_in']} -> {culled['faces_out']} faces")

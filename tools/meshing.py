@@ -3,21 +3,27 @@
 Marching cubes (scikit-image) on the fine occupancy at level 0.5 (logit 0), queried in chunks
 over the scene bound; vertex colours from the colour decoder. Space the mid/fine levels never
 observed takes the coarse level's prediction inside coarse voxels that were partially observed,
-and is coloured cyan; all other unobserved space is empty (occupancy 0).
+and is coloured cyan; all other unobserved space is empty (occupancy 0). Given an
+:class:`~nicepipe.tools.observed_hull.ObservedHull`, space outside it is occupied, as the
+reference mesher has it (that module says why).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from nicepipe.atomic import write_text_atomic
 from nicepipe.errors import NicepipeError
 from nicepipe.o3d import open3d
 from nicepipe.pipeline.observed import ObservedSpace
 from nicepipe.pipeline.scene import SceneModel
 from nicepipe.progress import progress
+from nicepipe.tools.observed_hull import ObservedHull
 
 PREDICTED_COLOUR = np.array([0.0, 1.0, 1.0])  # cyan, as in the paper's figures
 
@@ -48,9 +54,10 @@ def _coarse_cells_observed(scene: SceneModel, observed: ObservedSpace) -> tuple[
 
 @torch.no_grad()
 def occupancy_volume(
-    scene: SceneModel, observed: ObservedSpace | None, settings: MeshSettings
+    scene: SceneModel, observed: ObservedSpace | None, settings: MeshSettings, hull: ObservedHull | None = None
 ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-    """Occupancy on a regular grid over the bound: (volume (X, Y, Z), origin (3,), spacing, predicted mask)."""
+    """Occupancy on a regular grid over the bound: (volume (X, Y, Z), origin (3,), spacing, predicted mask).
+    Points outside ``hull`` are occupied (1), not predicted."""
     bound = scene.bound.cpu().numpy().astype(np.float64)
     extent = bound[1] - bound[0]
     spacing = settings.voxel_size if settings.voxel_size is not None else float(extent.max() / (settings.resolution - 1))
@@ -73,17 +80,16 @@ def occupancy_volume(
         p = torch.as_tensor(pts, dtype=torch.float32, device=device)
         values = []
         pred = []
+        inside_hull = None if hull is None else torch.from_numpy(hull.slice_mask(axes[0][ix], axes[1], axes[2]).reshape(-1))
         for s in range(0, slab, settings.chunk):
             q = p[s : s + settings.chunk]
             o = scene.query(q, "fine", with_coarse=coarse_flags is not None)
-            if observed is None:
-                values.append(o.occupancy.cpu())
-                pred.append(torch.zeros(len(q), dtype=torch.bool))
-                continue
-            seen = observed.contains(q).cpu()
-            val = torch.where(seen, o.occupancy.cpu(), torch.zeros_like(o.occupancy.cpu()))
+            val = o.occupancy.cpu()
             is_pred = torch.zeros(len(q), dtype=torch.bool)
-            if coarse_flags is not None:
+            if observed is not None:
+                seen = observed.contains(q).cpu()
+                val = torch.where(seen, val, torch.zeros_like(val))
+            if coarse_flags is not None:  # (only with an observed space)
                 flags, origin, size = coarse_flags
                 cells = torch.tensor(scene.grids.coarse.shape) - 1
                 ijk = torch.floor((q.cpu() - origin) / size).to(torch.int64)
@@ -91,6 +97,10 @@ def occupancy_volume(
                 partial = flags[(ijk[:, 0] * cells[1] + ijk[:, 1]) * cells[2] + ijk[:, 2]]
                 is_pred = (~seen) & partial
                 val = torch.where(is_pred, o.coarse_occupancy.cpu(), val)
+            if inside_hull is not None:
+                outside = ~inside_hull[s : s + settings.chunk]
+                val = torch.where(outside, torch.ones_like(val), val)
+                is_pred = is_pred & ~outside
             values.append(val)
             pred.append(is_pred)
         occ[ix * slab : (ix + 1) * slab] = torch.cat(values).numpy()
@@ -99,12 +109,12 @@ def occupancy_volume(
 
 
 @torch.no_grad()
-def extract_mesh(scene: SceneModel, observed: ObservedSpace | None, settings: MeshSettings = MeshSettings()):
+def extract_mesh(scene: SceneModel, observed: ObservedSpace | None, settings: MeshSettings = MeshSettings(), hull: ObservedHull | None = None):
     """An Open3D legacy TriangleMesh with vertex colours (world coordinates, metres)."""
     from skimage import measure
 
     o3d = open3d()
-    volume, origin, spacing, predicted = occupancy_volume(scene, observed, settings)
+    volume, origin, spacing, predicted = occupancy_volume(scene, observed, settings, hull)
     if volume.max() < 0.5 or volume.min() > 0.5:
         raise NicepipeError("the occupancy field has no surface inside the bound (nothing observed, or the run diverged)")
     verts, faces, _, _ = measure.marching_cubes(volume, level=0.5, spacing=(spacing,) * 3)
@@ -126,3 +136,29 @@ def extract_mesh(scene: SceneModel, observed: ObservedSpace | None, settings: Me
     mesh.vertex_colors = o3d.utility.Vector3dVector(rgb)
     mesh.compute_vertex_normals()
     return mesh
+
+
+MESH_INFO = "mesh.json"
+
+
+def mesh_run(run_dir: Path, settings: MeshSettings = MeshSettings(), *, hull: bool = True, device: str = "cpu") -> tuple[Path, dict]:
+    """``nicepipe mesh RUN``: the run's final model -> ``<run>/mesh.ply``, with how it was made in
+    ``<run>/mesh.json``. ``hull``: space outside the run's observed hull is occupied
+    (:mod:`nicepipe.tools.observed_hull`)."""
+    from nicepipe.pipeline.run_folder import load_run
+    from nicepipe.tools.mesh_sampling import save_open3d_mesh
+    from nicepipe.tools.observed_hull import run_observed_hull
+
+    run_dir = Path(run_dir)
+    loaded = load_run(run_dir, device)
+    observed_hull = run_observed_hull(loaded) if hull else None  # before the minutes of marching cubes
+    mesh = extract_mesh(loaded.scene, loaded.observed, settings, observed_hull)
+    out = run_dir / "mesh.ply"
+    save_open3d_mesh(mesh, out)
+    info = {
+        "mesh": str(out), "resolution": settings.resolution, "voxel_size_m": settings.voxel_size, "predict": settings.predict,
+        "observed_hull": None if observed_hull is None else observed_hull.summary(),
+        "vertices": len(mesh.vertices), "triangles": len(mesh.triangles),
+    }
+    write_text_atomic(run_dir / MESH_INFO, json.dumps(info, indent=2) + "\n")
+    return out, info

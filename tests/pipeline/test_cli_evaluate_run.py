@@ -245,3 +245,24 @@ def test_mode_conflicts(nicepipe, ws, workspace):
     assert r.exit_code == 1 and "do not combine it with --gt-mesh" in r.stderr
     r = nicepipe("evaluate")  # an empty workspace
     assert r.exit_code == 1 and "nothing to evaluate" in r.stderr
+
+
+def test_mesh_records_its_observed_hull_and_needs_the_sequence_for_it(nicepipe, ws, tmp_path):
+    run = copy_run(ws, "hulled")
+    r = nicepipe("mesh", "hulled", "--resolution", 32, ws=ws)
+    assert r.exit_code == 0, r
+    info = json.loads((run / "mesh.json").read_text())
+    assert "solid outside the hull of" in r.stdout and info["observed_hull"]["frames"] >= 2 and info["observed_hull"]["scale"] == 1.02
+    assert info["resolution"] == 32 and info["triangles"] > 0
+    r = nicepipe("mesh", "hulled", "--resolution", 32, "--no-hull", ws=ws)
+    assert r.exit_code == 0, r
+    assert "(no observed hull)" in r.stdout and json.loads((run / "mesh.json").read_text())["observed_hull"] is None
+    meta = json.loads((run / "run.json").read_text())
+    gone = tmp_path / "moved.h5"
+    (run / "run.json").write_text(json.dumps(meta | {"sequence": str(gone)}))
+    (run / "mesh.ply").unlink()
+    r = nicepipe("mesh", "hulled", ws=ws)
+    assert r.exit_code == 1 and f"sequence file {gone} of run {run} (run.json) does not exist" in r.stderr and "--no-hull" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (run / "mesh.ply").exists()
+    r = nicepipe("mesh", "hulled", "--resolution", 32, "--no-hull", ws=ws)
+    assert r.exit_code == 0, r  # without the hull the sequence is not needed

@@ -31,8 +31,8 @@ def build_workspace(root: Path) -> Path:
     from nicepipe.datasets.ingest import ingest
     from nicepipe.datasets.layout_writers import synthesize
     from nicepipe.pipeline.config import load_run_config
-    from nicepipe.pipeline.demo import mesh_run
     from nicepipe.pipeline.reconstruct import reconstruct
+    from nicepipe.tools.meshing import MeshSettings, mesh_run
 
     ws = root / "ws"
     raw = ws / "raw" / "replica" / SCENE
@@ -46,7 +46,7 @@ def build_workspace(root: Path) -> Path:
     torch.set_num_threads(1)
     try:
         reconstruct(seq, run, config)
-        mesh_run(run, resolution=48)
+        mesh_run(run, MeshSettings(resolution=48))
     finally:
         torch.set_num_threads(threads)
     return ws
