@@ -1,5 +1,6 @@
-"""Marching cubes on a scene's occupancy (``tools/meshing.py``), on an analytic sphere field:
-where the vertices lie, which way the faces point, and how many grid planes the bound gets."""
+"""Marching cubes on a scene's occupancy (``tools/meshing.py``), on analytic fields: where the
+vertices lie, which way the faces point, how many grid planes the bound gets, and the second
+surface behind a wall that the observed hull removes."""
 
 from __future__ import annotations
 
@@ -10,23 +11,29 @@ import torch
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.scene import QueryResult, SceneModel
 from nicepipe.tools.meshing import MeshSettings, extract_mesh, occupancy_volume
+from nicepipe.tools.observed_hull import hull_of_points
 
 CENTRE = torch.tensor([0.1, -0.2, 0.05])
 RADIUS = 0.5
 
 
-def sphere_scene(bound: list[list[float]]) -> SceneModel:
-    """A scene whose every stage answers a solid sphere (occupancy 1 inside), grey."""
+def analytic_scene(bound: list[list[float]], logit_of) -> SceneModel:  # noqa: ANN001 - points (M, 3) -> logit (M,)
+    """A scene whose every stage answers occupancy sigmoid(100 logit) of the points, grey."""
     scene = SceneModel(torch.tensor(bound, dtype=torch.float32), generator=torch.Generator().manual_seed(0))
 
     def query(points, stage, with_coarse=False):  # noqa: ANN001, ANN202
-        logit = RADIUS - (points - CENTRE).norm(dim=1)
+        logit = logit_of(points)
         occupancy = torch.sigmoid(100 * logit)
         rgb = torch.full((len(points), 3), 0.5) if stage == "color" else None
         return QueryResult(logit, occupancy, rgb, logit if with_coarse else None, occupancy if with_coarse else None)
 
     scene.query = query
     return scene
+
+
+def sphere_scene(bound: list[list[float]]) -> SceneModel:
+    """A solid sphere (occupancy 1 inside)."""
+    return analytic_scene(bound, lambda points: RADIUS - (points - CENTRE).norm(dim=1))
 
 
 def test_sphere_mesh_lies_on_the_surface_and_its_normals_point_out_of_the_material():
@@ -52,3 +59,21 @@ def test_the_longest_side_gets_exactly_resolution_planes():
 def test_a_zero_voxel_size_is_an_error_not_the_default_resolution():
     with pytest.raises(NicepipeError, match="mesh voxel size must be positive, got 0"):
         occupancy_volume(sphere_scene([[-1, -1, -1], [1, 1, 1]]), None, MeshSettings(voxel_size=0.0))
+
+
+def test_the_hull_removes_the_second_surface_behind_a_wall():
+    """A wall seen from x < 1: solid for 1 <= x <= 1.4 and free again behind it, as the free-space
+    start leaves the field past the band mapping trains."""
+    bound = [[0.0, -1.0, -1.0], [2.0, 1.0, 1.0]]
+    rng = np.random.default_rng(3)
+    seen = np.c_[np.full(400, 1.0), rng.uniform(-0.9, 0.9, (400, 2))]  # the wall's front, from a camera at x = 0
+    hull = hull_of_points(np.concatenate([seen, [[0.0, 0.0, 0.0]]]), n_frames=1)
+    settings = MeshSettings(resolution=41)
+
+    def slab(points: torch.Tensor) -> torch.Tensor:
+        return torch.minimum(points[:, 0] - 1.0, 1.4 - points[:, 0])
+
+    plain = np.asarray(extract_mesh(analytic_scene(bound, slab), None, settings).vertices)
+    cleaned = np.asarray(extract_mesh(analytic_scene(bound, slab), None, settings, hull).vertices)
+    assert np.abs(plain[:, 0] - 1.4).min() < 0.03  # without the hull: the back of the slab
+    assert np.abs(cleaned[:, 0] - 1.4).min() > 0.3 and np.abs(cleaned[:, 0] - 1.0).min() < 0.03

@@ -1,17 +1,13 @@
-"""The observed hull (``tools/observed_hull.py``) and what meshing does with it: the scaled hull's
-faces, the row-interval inside test against the point test, frames without a pose, and the
-second surface behind a wall that the hull removes."""
+"""The observed hull (``tools/observed_hull.py``): the scaled hull's faces, the row-interval inside
+test against the point test, frames without a pose (what meshing does with it: test_meshing.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.camera import Camera
-from nicepipe.pipeline.scene import QueryResult, SceneModel
-from nicepipe.tools.meshing import MeshSettings, extract_mesh
 from nicepipe.tools.observed_hull import HULL_SCALE, hull_of_points, observed_hull
 
 CUBE = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 1.0) for z in (0.0, 1.0)])
@@ -56,31 +52,3 @@ def test_a_camera_looking_at_a_wall_gives_the_pyramid_to_the_wall():
     assert calls == [0] and hull.n_frames == 1 and hull.n_points == 501  # 500 depth points + 1 camera centre
     assert hull.contains(np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 1.0], [0.0, 0.0, 1.99]])).all()
     assert not hull.contains(np.array([[0.0, 0.0, 2.1], [0.0, 0.0, -0.1], [1.5, 0.0, 1.0]])).any()
-
-
-def slab_scene(bound: list[list[float]]) -> SceneModel:
-    """A wall seen from x < 1: solid for 1 <= x <= 1.4, free again behind it (as the free-space
-    start leaves the field past the band mapping trains)."""
-    scene = SceneModel(torch.tensor(bound, dtype=torch.float32), generator=torch.Generator().manual_seed(0))
-
-    def query(points, stage, with_coarse=False):  # noqa: ANN001, ANN202
-        x = points[:, 0]
-        logit = torch.minimum(x - 1.0, 1.4 - x)
-        occupancy = torch.sigmoid(100 * logit)
-        rgb = torch.full((len(points), 3), 0.5) if stage == "color" else None
-        return QueryResult(logit, occupancy, rgb, logit if with_coarse else None, occupancy if with_coarse else None)
-
-    scene.query = query
-    return scene
-
-
-def test_the_hull_removes_the_second_surface_behind_a_wall():
-    bound = [[0.0, -1.0, -1.0], [2.0, 1.0, 1.0]]
-    rng = np.random.default_rng(3)
-    seen = np.c_[np.full(400, 1.0), rng.uniform(-0.9, 0.9, (400, 2))]  # the wall's front, from a camera at x = 0
-    hull = hull_of_points(np.concatenate([seen, [[0.0, 0.0, 0.0]]]), n_frames=1)
-    settings = MeshSettings(resolution=41)
-    plain = np.asarray(extract_mesh(slab_scene(bound), None, settings).vertices)
-    cleaned = np.asarray(extract_mesh(slab_scene(bound), None, settings, hull).vertices)
-    assert np.abs(plain[:, 0] - 1.4).min() < 0.03  # without the hull: the back of the slab
-    assert np.abs(cleaned[:, 0] - 1.4).min() > 0.3 and np.abs(cleaned[:, 0] - 1.0).min() < 0.03
