@@ -132,4 +132,7 @@ def run_observed_hull(run: LoadedRun) -> ObservedHull:
     with Sequence(path) as seq:
         if len(run.frames) and max(run.frames) >= len(seq):
             raise NicepipeError(f"run {run.run_dir} uses frame {max(run.frames)} but {path} has {len(seq)} frames (re-ingested?)")
-        return observed_hull(seq.camera, run.poses, lambda i: seq.depth(int(run.frames[i])), seed=run.config.seed)
+        try:
+            return observed_hull(seq.camera, run.poses, lambda i: seq.depth(int(run.frames[i])), seed=run.config.seed)
+        except NicepipeError as exc:
+            raise NicepipeError(f"run {run.run_dir}: {exc}; mesh with --no-hull") from None
