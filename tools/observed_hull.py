@@ -125,13 +125,11 @@ def run_observed_hull(run: LoadedRun) -> ObservedHull:
     """:func:`observed_hull` of a run: its estimated poses over its sequence's depth, the
     subsample drawn from the run config's seed."""
     from nicepipe.datasets.store import Sequence
+    from nicepipe.tools.run_evaluation import check_run_frames, require_run_sequence
 
-    path = run.sequence_path
-    if not path.is_file():
-        raise NicepipeError(f"sequence file {path} of run {run.run_dir} (run.json) does not exist; the observed hull needs its depth (or mesh with --no-hull)")
-    with Sequence(path) as seq:
-        if len(run.frames) and max(run.frames) >= len(seq):
-            raise NicepipeError(f"run {run.run_dir} uses frame {max(run.frames)} but {path} has {len(seq)} frames (re-ingested?)")
+    require_run_sequence(run.run_dir, run.sequence_path, "the observed hull needs its depth (or mesh with --no-hull)")
+    with Sequence(run.sequence_path) as seq:
+        check_run_frames(run.run_dir, seq, run.frames)
         try:
             return observed_hull(seq.camera, run.poses, lambda i: seq.depth(int(run.frames[i])), seed=run.config.seed)
         except NicepipeError as exc:

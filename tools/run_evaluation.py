@@ -35,6 +35,7 @@ import json
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -51,6 +52,9 @@ from nicepipe.tools.evaluation import (
     to_jsonable,
     write_outputs,
 )
+
+if TYPE_CHECKING:
+    from nicepipe.datasets.store import Sequence
 
 REFERENCE_METHODS = ("redwood", "colmap")
 TSDF_PREFIX = "baseline_tsdf_"
@@ -103,9 +107,20 @@ def open_run_folder(run_dir: Path) -> RunFolder:
     trajectory = run_dir / "trajectory.txt"
     if not trajectory.is_file():
         raise NicepipeError(f"run {run_dir} has no trajectory.txt: it did not finish (continue it with `nicepipe reconstruct --resume --run {run_dir.name}`)")
-    if not sequence.is_file():
-        raise NicepipeError(f"sequence file {sequence} of run {run_dir} (run.json) does not exist")
+    require_run_sequence(run_dir, sequence)
     return RunFolder(run_dir, sequence, trajectory, frames, bound, str(meta.get("dataset", "")), str(meta.get("scene", "")), meta)
+
+
+def require_run_sequence(run_dir: Path, sequence: Path, remedy: str = "") -> None:
+    """Error when the sequence file a run's run.json names is gone (``remedy``: appended after "; ")."""
+    if not Path(sequence).is_file():
+        raise NicepipeError(f"sequence file {sequence} of run {run_dir} (run.json) does not exist" + (f"; {remedy}" if remedy else ""))
+
+
+def check_run_frames(run_dir: Path, seq: Sequence, frames: list[int]) -> None:
+    """Error when the run uses a frame the open sequence ``seq`` does not have (re-ingested since)."""
+    if len(frames) and max(frames) >= len(seq):
+        raise NicepipeError(f"run {run_dir} uses frame {max(frames)} but {seq.path} has {len(seq)} frames (re-ingested?)")
 
 
 def run_poses(run: RunFolder, *, max_dt: float = DEFAULT_MAX_DT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -120,8 +135,7 @@ def run_poses(run: RunFolder, *, max_dt: float = DEFAULT_MAX_DT) -> tuple[np.nda
         raise NicepipeError(f"{run.trajectory} has {len(t)} poses for the run's {len(run.frames)} frames (run.json)")
     frames = np.asarray(run.frames[: len(t)], dtype=np.int64)
     with Sequence(run.sequence) as seq:
-        if frames.max() >= len(seq):
-            raise NicepipeError(f"run {run.path} uses frame {frames.max()} but {run.sequence} has {len(seq)} frames (re-ingested?)")
+        check_run_frames(run.path, seq, frames.tolist())
         expected = seq.timestamps[frames]
     off = np.abs(t - expected) > max_dt
     if off.any():

@@ -247,7 +247,7 @@ def test_mode_conflicts(nicepipe, ws, workspace):
     assert r.exit_code == 1 and "nothing to evaluate" in r.stderr
 
 
-def test_mesh_records_its_observed_hull_and_needs_the_sequence_for_it(nicepipe, ws, tmp_path):
+def test_mesh_records_its_observed_hull_and_needs_the_sequence_for_it(nicepipe, ws, shared, tmp_path):
     run = copy_run(ws, "hulled")
     r = nicepipe("mesh", "hulled", "--resolution", 32, ws=ws)
     assert r.exit_code == 0, r
@@ -266,3 +266,9 @@ def test_mesh_records_its_observed_hull_and_needs_the_sequence_for_it(nicepipe, 
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (run / "mesh.ply").exists()
     r = nicepipe("mesh", "hulled", "--resolution", 32, "--no-hull", ws=ws)
     assert r.exit_code == 0, r  # without the hull the sequence is not needed
+    short = ingest("replica", SCENE, workspace=tmp_path / "short", src=shared / "raw" / "replica" / SCENE, frames=slice(0, 5))
+    (run / "run.json").write_text(json.dumps(meta | {"sequence": str(short)}))  # a sequence re-ingested with fewer frames
+    (run / "mesh.ply").unlink()
+    r = nicepipe("mesh", "hulled", ws=ws)
+    assert r.exit_code == 1 and f"run {run} uses frame {max(meta['frames'])} but {short} has 5 frames (re-ingested?)" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (run / "mesh.ply").exists()
