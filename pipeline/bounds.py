@@ -1,37 +1,61 @@
 """The scene bound when the scene config has none: derived from the data, without ground truth.
 
 NICE-SLAM's grids are dense over a hand-set bound. For sequences without one (own recordings,
-unknown scenes) nicepipe runs a quick Open3D RGB-D odometry pre-pass over every ``stride``-th
-frame, chains it from the first frame's pose, back-projects a subsample of each visited frame's
-depth, and takes the 0.5-99.5 percentile box of those points, grown to hold the camera centres,
-plus a margin. (A camera outside the bound sees free space up to the box, see ``render``, but its
-near samples clamp to the border features, so the bound holds the cameras.) Ground-truth poses
-are never used (the same run is possible on a sequence without them). Geometry outside the
-bound clamps to the grid border, so a slightly small bound degrades gracefully.
+unknown scenes) nicepipe places every ``stride``-th frame by point-to-plane ICP of its depth
+against the previous such frame's, chained from the first frame's pose, back-projects a
+subsample of each visited frame's depth, and takes the 0.5-99.5 percentile box of those points,
+grown to hold the camera centres, plus a margin. (A camera outside the bound sees free space up
+to the box, see ``render``, but its near samples clamp to the border features, so the bound holds
+the cameras.) Ground-truth poses are never used (the same run is possible on a sequence without
+them). Geometry outside the bound clamps to the grid border, so a slightly small bound degrades
+gracefully; a rotated one does not.
 
-Across a frame loss (a timestamp gap) odometry between two frames 47-75 cm and 26-53 degrees apart
-returns a wrong motion without failing, and the bound then misses what the camera sees after the
-gap: on a synthetic Co-Fusion room with frames 16-59 dropped only 52 % of the first frame after
-the gap lay inside it, and tracking, though relocalised to 1.9 cm, was lost two frames later. So the
-first frame after each gap is visited too and placed by the relocalisation tracking uses
-(``pipeline/relocalise.py``) against the frames visited before it.
+Why ICP and not Open3D's RGB-D odometry, which this pre-pass used until session 32: with its
+default iterations (20 / 10 / 5 per pyramid level) the odometry stops short of the motion between
+frames 5 apart, and the chain drifted 11-22 degrees on average over 100-frame synthetic rooms
+(room 0 of ``benchmarks/slam.py``: 33 cm and 22 degrees; room 1's bound left out a wall the
+cameras saw) and 18 cm / 5 degrees over ICL-NUIM's 211 frames. The ICP of
+:mod:`~nicepipe.pipeline.relocalise` (deterministic, coarse to fine) chains the same frames to
+0.2 cm / 0.1 degrees (room 0), 1.7 cm / 0.5 degrees (ICL-NUIM) and 1.7 cm / 0.7 degrees (TUM
+fr1/xyz, where the odometry reads 1.2 cm / 0.3 degrees). Where ICP finds too little overlap
+(inlier fraction under ``min_fitness``: a flat or empty view) the odometry's motion is taken.
+
+Across a frame loss (a timestamp gap) the frames are 47-75 cm and 26-53 degrees apart, beyond
+both, and the bound then misses what the camera sees after the gap: on a synthetic Co-Fusion
+room with frames 16-59 dropped only 52 % of the first frame after the gap lay inside it, and
+tracking, though relocalised to 1.9 cm, was lost two frames later. So the first frame after each
+gap is visited too and placed by the relocalisation tracking uses (``pipeline/relocalise.py``)
+against the frames visited before it.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
 from nicepipe.datasets.store import Sequence
 from nicepipe.errors import NicepipeError
+from nicepipe.o3d import open3d
 from nicepipe.pipeline.camera import backproject
 from nicepipe.pipeline.odometry import RGBDOdometry
-from nicepipe.pipeline.relocalise import relocalise
+from nicepipe.pipeline.relocalise import icp_coarse_to_fine, relocalise
 
 log = logging.getLogger(__name__)
 
 BOUND_QUANTUM = 0.01  # metres
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """The last visited frame: its pose, its depth in world coordinates (ICP's target) and its
+    images (odometry's, read only when ICP does not place the next frame)."""
+
+    pose: np.ndarray
+    world: np.ndarray
+    rgb: np.ndarray
+    raw: np.ndarray
 
 
 def estimate_bound(
@@ -47,11 +71,13 @@ def estimate_bound(
     min_fitness: float = 0.3,
     max_contradiction: float = 0.05,
 ) -> tuple[np.ndarray, dict]:
-    """(2, 3) bound [min, max] and a small report (frames used, odometry failures, frames placed
-    by relocalisation after a gap longer than ``gap_seconds``; None: no gap handling). The
-    relocalised pose is taken on the terms tracking takes it (``tracking.gap_min_fitness`` and
-    ``gap_max_contradiction``), else odometry's."""
+    """(2, 3) bound [min, max] and a small report (frames used, frames that ICP left to the
+    odometry and of those the ones it failed on, frames placed by relocalisation after a gap
+    longer than ``gap_seconds``; None: no gap handling). The relocalised pose is taken on the
+    terms tracking takes it (``tracking.gap_min_fitness`` and ``gap_max_contradiction``), else
+    ICP's against the previous visited frame."""
     cam = seq.camera
+    o3d = open3d()
     odometry = RGBDOdometry(cam, depth_max)
     frames = list(frames)
     stamps = np.asarray(seq.timestamps, dtype=np.float64)[frames]
@@ -59,36 +85,45 @@ def estimate_bound(
     position = {f: k for k, f in enumerate(frames)}
     visit = sorted(set(frames[::stride]) | {frames[-1]} | after_gap, key=position.__getitem__)
     rng = np.random.default_rng(0)
-    pose = np.array(first_pose, dtype=np.float64)
     clouds = []
     centres = []
-    failures = relocalised = 0
-    prev = None
+    by_odometry = failures = relocalised = 0
+    prev: _Placed | None = None
     visited: list[tuple[np.ndarray, np.ndarray]] = []  # (depth, pose) of the frames placed so far
     for i in visit:
         raw = seq.depth(i)
-        cur = odometry.image(seq.rgb(i), raw)
         depth = np.where(raw < depth_max, raw, 0.0)
-        found = None
-        if prev is not None and i in after_gap:
-            found = relocalise(cam, depth, prev[0], visited, depth_max=depth_max)
-            found = found if found is not None and found.accepted(min_fitness, max_contradiction) else None
-        if found is not None:
-            pose = found.c2w
-            relocalised += 1
-        elif prev is not None:
-            trans = odometry.relative(cur, prev[1])
-            if trans is not None:
-                pose = prev[0] @ trans  # trans maps points of `cur` into the camera frame of `prev`
+        local = backproject(cam, depth)
+        pose = np.array(first_pose, dtype=np.float64)
+        if prev is not None:
+            found = None
+            if i in after_gap:
+                found = relocalise(cam, depth, prev.pose, visited, depth_max=depth_max)
+                found = found if found is not None and found.accepted(min_fitness, max_contradiction) else None
+                relocalised += found is not None
+            if found is None and len(local) and len(prev.world):
+                found = icp_coarse_to_fine(
+                    o3d.geometry.PointCloud(o3d.utility.Vector3dVector(local)),
+                    o3d.geometry.PointCloud(o3d.utility.Vector3dVector(prev.world)),
+                    prev.pose,
+                )
+                found = found if found is not None and found.fitness >= min_fitness else None
+            if found is not None:
+                pose = found.c2w
             else:
-                failures += 1
-                pose = prev[0]
+                by_odometry += 1
+                trans = odometry.relative(odometry.image(seq.rgb(i), raw), odometry.image(prev.rgb, prev.raw))
+                if trans is not None:
+                    pose = prev.pose @ trans  # trans maps points of frame i into the camera frame of `prev`
+                else:
+                    failures += 1
+                    pose = prev.pose
         visited.append((depth, pose.copy()))
         centres.append(pose[:3, 3].copy())
-        pts = backproject(cam, depth, pose)
+        pts = local @ pose[:3, :3].T + pose[:3, 3]
         if len(pts):
             clouds.append(pts[rng.choice(len(pts), size=min(points_per_frame, len(pts)), replace=False)])
-        prev = (pose, cur)
+        prev = _Placed(pose, pts, seq.rgb(i), raw)
     if not clouds:
         raise NicepipeError(f"cannot derive a scene bound for {seq.path}: no frame has valid depth; set `bound` in the config")
     pts = np.concatenate(clouds)
@@ -101,8 +136,8 @@ def estimate_bound(
     lo = np.floor(lo / BOUND_QUANTUM) * BOUND_QUANTUM
     hi = np.ceil(hi / BOUND_QUANTUM) * BOUND_QUANTUM
     if failures:
-        log.warning("bound pre-pass: RGB-D odometry failed on %d of %d frame pairs", failures, len(visit) - 1)
-    report = {"frames_used": len(visit), "odometry_failures": failures, "points": int(len(pts))}
+        log.warning("bound pre-pass: %d of %d frames placed neither by ICP nor by RGB-D odometry (the previous pose kept)", failures, len(visit) - 1)
+    report = {"frames_used": len(visit), "placed_by_odometry": by_odometry, "odometry_failures": failures, "points": int(len(pts))}
     if gap_seconds is not None:
         report["relocalised_after_gap"] = relocalised
     return np.stack([lo, hi]), report

@@ -93,7 +93,7 @@ def relocalise(
         starts += [c.pose for c in register(source_points, target_all, viewpoints)]
     best: tuple[float, Relocalisation] | None = None
     for begin in starts:
-        found = _icp_coarse_to_fine(source_full, target_full, begin)
+        found = icp_coarse_to_fine(source_full, target_full, begin)
         if found is None:
             continue
         found = replace(found, contradiction=two_way_contradiction(camera, frame_depth, source_points, found.c2w, target_all, seen))
@@ -103,7 +103,10 @@ def relocalise(
     return None if best is None else best[1]
 
 
-def _icp_coarse_to_fine(source_full, target_full, start: np.ndarray) -> Relocalisation | None:  # noqa: ANN001 - Open3D clouds
+def icp_coarse_to_fine(source_full, target_full, start: np.ndarray) -> Relocalisation | None:  # noqa: ANN001 - Open3D clouds
+    """Point-to-plane ICP of the Open3D clouds ``source_full`` (camera frame) to ``target_full``
+    (world) over :data:`SCALES`, from the c2w pose ``start``; None when every scale has too few
+    points. The contradiction is left at 0 (the caller's to compute)."""
     o3d = open3d()
     pose, fitness, rmse = start, None, None
     for voxel, distance in SCALES:

@@ -1,4 +1,4 @@
-"""The derived scene bound (odometry pre-pass) holds what the camera sees, across a frame loss too."""
+"""The derived scene bound (ICP pre-pass) holds what the camera sees, when it turns and across a frame loss."""
 
 from __future__ import annotations
 
@@ -53,3 +53,30 @@ def test_bound_without_gaps_is_unchanged_by_gap_handling(gap_sequence):
         b, info = estimate_bound(seq, seq.poses[0], frames, margin=0.3, gap_seconds=0.25)
         assert np.array_equal(a, b) and info["relocalised_after_gap"] == 0
         assert min(_inside(seq, b, i) for i in frames) > 0.98
+
+
+@pytest.fixture(scope="module")
+def turning_sequence(tmp_path_factory) -> Path:
+    """Synthetic Replica room 0 (``benchmarks/slam.py``'s room), 100 frames at 160x120: the camera
+    turns 0.7 degrees a frame, and RGB-D odometry between every 5th frame drifted 19 degrees on
+    average (session 32)."""
+    root = tmp_path_factory.mktemp("turning")
+    synthesize("replica", root / "raw", n_frames=100, size=(160, 120), seed=0)
+    return ingest("replica", "room", workspace=root, src=root / "raw")
+
+
+def test_bound_holds_every_frame_of_a_turning_camera(turning_sequence):
+    with Sequence(turning_sequence) as seq:
+        frames = list(range(len(seq)))
+        bound, info = estimate_bound(seq, seq.poses[0], frames, margin=0.3)
+        assert info["placed_by_odometry"] == 0 and info["frames_used"] == 21
+        # measured: all of every frame inside; with the odometry chain 75 % of the last frame (mean 92 %)
+        assert min(_inside(seq, bound, i) for i in frames) > 0.99
+
+
+def test_frames_icp_cannot_place_fall_back_to_odometry(turning_sequence):
+    with Sequence(turning_sequence) as seq:
+        frames = list(range(len(seq)))
+        bound, info = estimate_bound(seq, seq.poses[0], frames, margin=0.3, min_fitness=1.01)  # no ICP result is enough
+        assert info["placed_by_odometry"] == info["frames_used"] - 1 and info["odometry_failures"] == 0
+        assert min(_inside(seq, bound, i) for i in frames) < 0.9  # the drifting odometry chain (0.75 measured)
