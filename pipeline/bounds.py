@@ -49,13 +49,12 @@ BOUND_QUANTUM = 0.01  # metres
 
 @dataclass(frozen=True)
 class _Placed:
-    """The last visited frame: its pose, its depth in world coordinates (ICP's target) and its
-    images (odometry's, read only when ICP does not place the next frame)."""
+    """The last visited frame: its index (odometry reads its images again only when ICP does not
+    place the next frame), its pose and its depth in world coordinates (ICP's target)."""
 
+    index: int
     pose: np.ndarray
     world: np.ndarray
-    rgb: np.ndarray
-    raw: np.ndarray
 
 
 def estimate_bound(
@@ -112,7 +111,7 @@ def estimate_bound(
                 pose = found.c2w
             else:
                 by_odometry += 1
-                trans = odometry.relative(odometry.image(seq.rgb(i), raw), odometry.image(prev.rgb, prev.raw))
+                trans = odometry.relative(odometry.image(seq.rgb(i), raw), odometry.image(seq.rgb(prev.index), seq.depth(prev.index)))
                 if trans is not None:
                     pose = prev.pose @ trans  # trans maps points of frame i into the camera frame of `prev`
                 else:
@@ -123,7 +122,7 @@ def estimate_bound(
         pts = local @ pose[:3, :3].T + pose[:3, 3]
         if len(pts):
             clouds.append(pts[rng.choice(len(pts), size=min(points_per_frame, len(pts)), replace=False)])
-        prev = _Placed(pose, pts, seq.rgb(i), raw)
+        prev = _Placed(i, pose, pts)
     if not clouds:
         raise NicepipeError(f"cannot derive a scene bound for {seq.path}: no frame has valid depth; set `bound` in the config")
     pts = np.concatenate(clouds)
