@@ -12,11 +12,12 @@ run's ``log.jsonl``; first frame excluded), the wall time per frame, the peak me
 RMSE against the ground truth. The last line is a JSON object with ``tracking_ms``,
 ``mapping_ms``, ``frame_s``, ``peak_mb`` and ``ate_cm``.
 
-The ATE is one run seed's (the config's, 0; ``--set seed=N`` for another), and on this sequence
-it is one draw of a wide spread: in session 29 (1 thread) run seeds 0-3 ended at 10.53, 4.32,
-12.26 and 8.65 cm, so compare ATEs over several seeds, not one (README, "Status of the SLAM
-stage"). The timings barely move with the seed. With ``--set mapping.lr_middle=0.02`` (the cpu and
-test presets' mid-grid rate) seeds 0-3 end at 4.01, 2.47, 3.92 and 4.20 cm.
+The ATE is one run seed's (the config's, 0; ``--set seed=N`` for another); compare ATEs over
+several seeds, not one (README, "Status of the SLAM stage"). In session 32 (1 thread) run seeds
+0-1 ended at 2.66 and 1.57 cm. Before, in the bound of the odometry pre-pass, which was turned
+22 degrees against this room, seeds 0-3 ended at 10.53, 4.32, 12.26 and 8.65 cm (session 29),
+and 4.01, 2.47, 3.92 and 4.20 cm with ``--set mapping.lr_middle=0.02``. The timings barely move
+with the seed.
 
 Usage: ``python benchmarks/slam.py [--frames N] [--first-iters N] [--threads T] [--device cuda] [--set KEY=VALUE ...]``
 """
