@@ -1,7 +1,8 @@
 """Mesh extraction from a scene model (paper Sec. 3.5 / supplementary; PAPER.md "Meshing").
 
-Marching cubes (scikit-image) on the fine occupancy at level 0.5 (logit 0), queried in chunks
-over the scene bound; vertex colours from the colour decoder. Space the mid/fine levels never
+Marching cubes (scikit-image) on the fine occupancy, queried in chunks over the scene bound, at
+the level the run's own sensor depth sits at (:mod:`nicepipe.tools.iso_level`; the paper's 0.5
+when asked); vertex colours from the colour decoder. Space the mid/fine levels never
 observed takes the coarse level's prediction inside coarse voxels that were partially observed,
 and is coloured cyan; all other unobserved space is empty (occupancy 0). Given an
 :class:`~nicepipe.tools.observed_hull.ObservedHull`, space outside it is occupied, as the
@@ -11,7 +12,7 @@ reference mesher has it (that module says why).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from nicepipe.o3d import open3d
 from nicepipe.pipeline.observed import ObservedSpace
 from nicepipe.pipeline.scene import SceneModel
 from nicepipe.progress import progress
+from nicepipe.tools.iso_level import IsoLevel, sensor_depth_level
 from nicepipe.tools.observed_hull import ObservedHull
 
 PREDICTED_COLOUR = np.array([0.0, 1.0, 1.0])  # cyan, as in the paper's figures
@@ -36,6 +38,10 @@ class MeshSettings:
     """metres between grid points; overrides ``resolution``"""
     predict: bool = True
     """fill unobserved space inside partially observed coarse voxels with the coarse prediction"""
+    level: float | str = "auto"
+    """occupancy level of the surface: a number in (0, 1) (the paper's 0.5), or ``"auto"``, the
+    median fine occupancy at the run's sensor depth (:mod:`nicepipe.tools.iso_level`; only
+    :func:`mesh_run` can resolve it)"""
     chunk: int = 65536
 
 
@@ -113,11 +119,14 @@ def extract_mesh(scene: SceneModel, observed: ObservedSpace | None, settings: Me
     """An Open3D legacy TriangleMesh with vertex colours (world coordinates, metres)."""
     from skimage import measure
 
+    if isinstance(settings.level, str):
+        raise NicepipeError(f"mesh level {settings.level!r} needs a run's sensor depth (mesh_run); give a number instead")
+    level = float(settings.level)
     o3d = open3d()
     volume, origin, spacing, predicted = occupancy_volume(scene, observed, settings, hull)
-    if volume.max() < 0.5 or volume.min() > 0.5:
-        raise NicepipeError("the occupancy field has no surface inside the bound (nothing observed, or the run diverged)")
-    verts, faces, _, _ = measure.marching_cubes(volume, level=0.5, spacing=(spacing,) * 3)
+    if volume.max() < level or volume.min() > level:
+        raise NicepipeError(f"the occupancy field has no surface at level {level:g} inside the bound (nothing observed, or the run diverged)")
+    verts, faces, _, _ = measure.marching_cubes(volume, level=level, spacing=(spacing,) * 3)
     # scikit-image winds its triangles facing the higher values (into the occupied material);
     # reversed, the faces and Open3D's vertex normals point out into free space, as a viewer
     # and the TSDF baseline's mesh expect
@@ -144,20 +153,28 @@ MESH_INFO = "mesh.json"
 def mesh_run(run_dir: Path, settings: MeshSettings = MeshSettings(), *, hull: bool = True, device: str = "cpu") -> tuple[Path, dict]:
     """``nicepipe mesh RUN``: the run's final model -> ``<run>/mesh.ply``, with how it was made in
     ``<run>/mesh.json``. ``hull``: space outside the run's observed hull is occupied
-    (:mod:`nicepipe.tools.observed_hull`)."""
+    (:mod:`nicepipe.tools.observed_hull`); ``settings.level`` ``"auto"`` is resolved from the
+    same depth sample the hull is built from."""
     from nicepipe.pipeline.run_folder import load_run
     from nicepipe.tools.mesh_sampling import save_open3d_mesh
-    from nicepipe.tools.observed_hull import run_observed_hull
+    from nicepipe.tools.observed_hull import run_depth_points, run_observed_hull
 
     run_dir = Path(run_dir)
     loaded = load_run(run_dir, device)
-    observed_hull = run_observed_hull(loaded) if hull else None  # before the minutes of marching cubes
-    mesh = extract_mesh(loaded.scene, loaded.observed, settings, observed_hull)
+    auto = settings.level == "auto"
+    sample = None
+    if hull or auto:  # before the minutes of marching cubes
+        uses = [(what, instead) for what, instead, on in (("the observed hull", "--no-hull", hull), ("the automatic level", "--level 0.5", auto)) if on]
+        needs = " and ".join(u[0] for u in uses) + (" need" if len(uses) > 1 else " needs")
+        sample = run_depth_points(loaded, f"{needs} its depth (or mesh with {' '.join(u[1] for u in uses)})")
+    observed_hull = run_observed_hull(loaded, sample) if hull else None
+    iso = sensor_depth_level(loaded.scene, loaded.observed, sample[0]) if auto else IsoLevel(float(settings.level), "given")
+    mesh = extract_mesh(loaded.scene, loaded.observed, replace(settings, level=iso.level), observed_hull)
     out = run_dir / "mesh.ply"
     save_open3d_mesh(mesh, out)
     info = {
         "mesh": str(out), "resolution": settings.resolution, "voxel_size_m": settings.voxel_size, "predict": settings.predict,
-        "observed_hull": None if observed_hull is None else observed_hull.summary(),
+        "level": iso.summary(), "observed_hull": None if observed_hull is None else observed_hull.summary(),
         "vertices": len(mesh.vertices), "triangles": len(mesh.triangles),
     }
     write_text_atomic(run_dir / MESH_INFO, json.dumps(info, indent=2) + "\n")

@@ -89,7 +89,7 @@ def hull_of_points(points: np.ndarray, n_frames: int, scale: float = HULL_SCALE)
     return ObservedHull(normals.copy(), offsets, len(points), n_frames)
 
 
-def observed_hull(
+def depth_points(
     camera: Camera,
     poses: np.ndarray,
     depth_of: Callable[[int], np.ndarray],
@@ -97,17 +97,19 @@ def observed_hull(
     stride: int = 5,
     points_per_frame: int = 4000,
     seed: int = 0,
-) -> ObservedHull:
-    """The hull of every camera centre of ``poses`` (N, 4, 4) and of ``points_per_frame`` depth
-    points of every ``stride``-th pose and the last (``depth_of(i)``: the depth of pose i, metres).
+) -> tuple[np.ndarray, int]:
+    """World points (M, 3) of ``points_per_frame`` depth pixels of every ``stride``-th pose of
+    ``poses`` (N, 4, 4) and the last (``depth_of(i)``: the depth of pose i, metres), back-projected
+    at those poses, and how many frames gave them. The sample that the observed hull and the
+    mesh's iso-level (:mod:`nicepipe.tools.iso_level`) are both read from.
 
     Poses that are not finite (frames a run could not place) are skipped."""
     if stride < 1 or points_per_frame < 1:
-        raise NicepipeError(f"observed hull: stride and points per frame must be at least 1, got {stride} and {points_per_frame}")
+        raise NicepipeError(f"depth sample: stride and points per frame must be at least 1, got {stride} and {points_per_frame}")
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     finite = np.isfinite(poses).all(axis=(1, 2))
     rng = np.random.default_rng(seed)
-    parts = [poses[finite, :3, 3]]
+    parts = [np.zeros((0, 3))]
     visit = sorted(set(range(0, len(poses), stride)) | ({len(poses) - 1} if len(poses) else set()))
     frames = 0
     for i in visit:
@@ -118,19 +120,47 @@ def observed_hull(
             points = points[rng.choice(len(points), points_per_frame, replace=False)]
         parts.append(points)
         frames += 1
-    return hull_of_points(np.concatenate(parts), frames)
+    return np.concatenate(parts), frames
 
 
-def run_observed_hull(run: LoadedRun) -> ObservedHull:
-    """:func:`observed_hull` of a run: its estimated poses over its sequence's depth, the
-    subsample drawn from the run config's seed."""
+def observed_hull(
+    camera: Camera,
+    poses: np.ndarray,
+    depth_of: Callable[[int], np.ndarray],
+    *,
+    stride: int = 5,
+    points_per_frame: int = 4000,
+    seed: int = 0,
+) -> ObservedHull:
+    """The hull of every finite camera centre of ``poses`` (N, 4, 4) and of :func:`depth_points`."""
+    points, frames = depth_points(camera, poses, depth_of, stride=stride, points_per_frame=points_per_frame, seed=seed)
+    return hull_of_run_points(poses, points, frames)
+
+
+def hull_of_run_points(poses: np.ndarray, points: np.ndarray, frames: int) -> ObservedHull:
+    """The hull of the finite camera centres of ``poses`` (N, 4, 4) and the depth ``points`` (M, 3)."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    centres = poses[np.isfinite(poses).all(axis=(1, 2)), :3, 3]
+    return hull_of_points(np.concatenate([centres, points]), frames)
+
+
+def run_depth_points(run: LoadedRun, remedy: str) -> tuple[np.ndarray, int]:
+    """:func:`depth_points` of a run: its estimated poses over its sequence's depth, the
+    subsample drawn from the run config's seed. ``remedy``: what needs them and what to do
+    instead, for the error when the sequence is gone."""
     from nicepipe.datasets.store import Sequence
     from nicepipe.tools.run_evaluation import check_run_frames, require_run_sequence
 
-    require_run_sequence(run.run_dir, run.sequence_path, "the observed hull needs its depth (or mesh with --no-hull)")
+    require_run_sequence(run.run_dir, run.sequence_path, remedy)
     with Sequence(run.sequence_path) as seq:
         check_run_frames(run.run_dir, seq, run.frames)
-        try:
-            return observed_hull(seq.camera, run.poses, lambda i: seq.depth(int(run.frames[i])), seed=run.config.seed)
-        except NicepipeError as exc:
-            raise NicepipeError(f"run {run.run_dir}: {exc}; mesh with --no-hull") from None
+        return depth_points(seq.camera, run.poses, lambda i: seq.depth(int(run.frames[i])), seed=run.config.seed)
+
+
+def run_observed_hull(run: LoadedRun, sample: tuple[np.ndarray, int] | None = None) -> ObservedHull:
+    """:func:`observed_hull` of a run (``sample``: its :func:`run_depth_points`, if already read)."""
+    points, frames = sample if sample is not None else run_depth_points(run, "the observed hull needs its depth (or mesh with --no-hull)")
+    try:
+        return hull_of_run_points(run.poses, points, frames)
+    except NicepipeError as exc:
+        raise NicepipeError(f"run {run.run_dir}: {exc}; mesh with --no-hull") from None

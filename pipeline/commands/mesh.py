@@ -11,15 +11,19 @@ import click
 @click.option("--voxel-size", type=float, default=None, help="Metres between grid points (overrides --resolution).")
 @click.option("--no-predict", is_flag=True, help="Leave unobserved space empty instead of filling it with the coarse prediction.")
 @click.option("--no-hull", is_flag=True, help="Keep what the field holds outside the convex hull of the observed depth (by default it is solid, as in the reference mesher).")
+@click.option("--level", "level_text", default="auto", show_default=True, metavar="auto|L",
+              help="Occupancy level of the surface: a number in (0, 1) (0.5 is the paper's), or auto, the median fine occupancy at the run's own sensor depth.")
 @click.pass_obj
-def mesh(obj, run, resolution, voxel_size, no_predict, no_hull) -> None:  # noqa: ANN001
+def mesh(obj, run, resolution, voxel_size, no_predict, no_hull, level_text) -> None:  # noqa: ANN001
     """Extract the mesh of RUN (name or folder; default: the most recent run)."""
     from nicepipe.pipeline.workspace import ensure_writable_dir, find_run
+    from nicepipe.tools.iso_level import describe_level, parse_level
     from nicepipe.tools.meshing import MeshSettings, mesh_run
 
+    level = parse_level(level_text)
     run_dir = ensure_writable_dir(find_run(obj.workspace, run))  # before the minutes of marching cubes
-    settings = MeshSettings(resolution=resolution, voxel_size=voxel_size, predict=not no_predict)
+    settings = MeshSettings(resolution=resolution, voxel_size=voxel_size, predict=not no_predict, level=level)
     out, info = mesh_run(run_dir, settings, hull=not no_hull, device=obj.device)
     hull = info["observed_hull"]
     where = "no observed hull" if hull is None else f"solid outside the hull of {hull['frames']} frames' depth"
-    click.echo(f"{out}: {info['vertices']} vertices, {info['triangles']} triangles ({where})")
+    click.echo(f"{out}: {info['vertices']} vertices, {info['triangles']} triangles at {describe_level(info['level'])} ({where})")

@@ -247,16 +247,23 @@ def test_mode_conflicts(nicepipe, ws, workspace):
     assert r.exit_code == 1 and "nothing to evaluate" in r.stderr
 
 
-def test_mesh_records_its_observed_hull_and_needs_the_sequence_for_it(nicepipe, ws, shared, tmp_path):
+def test_mesh_records_its_hull_and_level_and_needs_the_sequence_for_them(nicepipe, ws, shared, tmp_path):
     run = copy_run(ws, "hulled")
     r = nicepipe("mesh", "hulled", "--resolution", 32, ws=ws)
     assert r.exit_code == 0, r
     info = json.loads((run / "mesh.json").read_text())
     assert "solid outside the hull of" in r.stdout and info["observed_hull"]["frames"] >= 2 and info["observed_hull"]["scale"] == 1.02
     assert info["resolution"] == 32 and info["triangles"] > 0
-    r = nicepipe("mesh", "hulled", "--resolution", 32, "--no-hull", ws=ws)
+    level = info["level"]  # the default: the median occupancy at the hull's own depth sample
+    assert level["source"] == "sensor depth" and 0 < level["points"] <= info["observed_hull"]["points"]
+    assert level["level"] == pytest.approx(float(np.clip(level["occupancy_quartiles"][1], 0.05, 0.95)), abs=1e-4)
+    assert f"at level {level['level']:.3f}, the median fine occupancy at {level['points']} sensor-depth points" in r.stdout
+    r = nicepipe("mesh", "hulled", "--resolution", 32, "--no-hull", "--level", "0.5", ws=ws)
     assert r.exit_code == 0, r
-    assert "(no observed hull)" in r.stdout and json.loads((run / "mesh.json").read_text())["observed_hull"] is None
+    info = json.loads((run / "mesh.json").read_text())
+    assert "at level 0.5 (no observed hull)" in r.stdout and info["observed_hull"] is None and info["level"] == {"level": 0.5, "source": "given"}
+    r = nicepipe("mesh", "hulled", "--level", "1.5", ws=ws)
+    assert r.exit_code == 1 and r.stderr.strip() == "nicepipe: error: mesh level must lie strictly between 0 and 1, got 1.5", r.stderr
     meta = json.loads((run / "run.json").read_text())
     gone = tmp_path / "moved.h5"
     (run / "run.json").write_text(json.dumps(meta | {"sequence": str(gone)}))
@@ -264,8 +271,10 @@ def test_mesh_records_its_observed_hull_and_needs_the_sequence_for_it(nicepipe, 
     r = nicepipe("mesh", "hulled", ws=ws)
     assert r.exit_code == 1 and f"sequence file {gone} of run {run} (run.json) does not exist" in r.stderr and "--no-hull" in r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (run / "mesh.ply").exists()
-    r = nicepipe("mesh", "hulled", "--resolution", 32, "--no-hull", ws=ws)
-    assert r.exit_code == 0, r  # without the hull the sequence is not needed
+    r = nicepipe("mesh", "hulled", "--resolution", 32, "--no-hull", ws=ws)  # the automatic level still reads the depth
+    assert r.exit_code == 1 and "the automatic level needs its depth (or mesh with --level 0.5)" in r.stderr, r.stderr
+    r = nicepipe("mesh", "hulled", "--resolution", 32, "--no-hull", "--level", "0.5", ws=ws)
+    assert r.exit_code == 0, r  # without the hull and with a given level the sequence is not needed
     short = ingest("replica", SCENE, workspace=tmp_path / "short", src=shared / "raw" / "replica" / SCENE, frames=slice(0, 5))
     (run / "run.json").write_text(json.dumps(meta | {"sequence": str(short)}))  # a sequence re-ingested with fewer frames
     (run / "mesh.ply").unlink()

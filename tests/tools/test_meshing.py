@@ -1,6 +1,7 @@
 """Marching cubes on a scene's occupancy (``tools/meshing.py``), on analytic fields: where the
-vertices lie, which way the faces point, how many grid planes the bound gets, and the second
-surface behind a wall that the observed hull removes."""
+vertices lie, which way the faces point, how many grid planes the bound gets, the second
+surface behind a wall that the observed hull removes, and the level read from sensor depth
+(``tools/iso_level.py``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import torch
 
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.scene import QueryResult, SceneModel
+from nicepipe.tools.iso_level import LEVEL_RANGE, MIN_POINTS, PAPER_LEVEL, parse_level, sensor_depth_level
 from nicepipe.tools.meshing import MeshSettings, extract_mesh, occupancy_volume
 from nicepipe.tools.observed_hull import hull_of_points
 
@@ -37,7 +39,7 @@ def sphere_scene(bound: list[list[float]]) -> SceneModel:
 
 
 def test_sphere_mesh_lies_on_the_surface_and_its_normals_point_out_of_the_material():
-    mesh = extract_mesh(sphere_scene([[-1, -1, -1], [1, 1, 1]]), None, MeshSettings(resolution=48))
+    mesh = extract_mesh(sphere_scene([[-1, -1, -1], [1, 1, 1]]), None, MeshSettings(resolution=48, level=0.5))
     v = np.asarray(mesh.vertices)
     n = np.asarray(mesh.vertex_normals)
     radius = np.linalg.norm(v - CENTRE.numpy(), axis=1)
@@ -68,7 +70,7 @@ def test_the_hull_removes_the_second_surface_behind_a_wall():
     rng = np.random.default_rng(3)
     seen = np.c_[np.full(400, 1.0), rng.uniform(-0.9, 0.9, (400, 2))]  # the wall's front, from a camera at x = 0
     hull = hull_of_points(np.concatenate([seen, [[0.0, 0.0, 0.0]]]), n_frames=1)
-    settings = MeshSettings(resolution=41)
+    settings = MeshSettings(resolution=41, level=0.5)
 
     def slab(points: torch.Tensor) -> torch.Tensor:
         return torch.minimum(points[:, 0] - 1.0, 1.4 - points[:, 0])
@@ -77,3 +79,46 @@ def test_the_hull_removes_the_second_surface_behind_a_wall():
     cleaned = np.asarray(extract_mesh(analytic_scene(bound, slab), None, settings, hull).vertices)
     assert np.abs(plain[:, 0] - 1.4).min() < 0.03  # without the hull: the back of the slab
     assert np.abs(cleaned[:, 0] - 1.4).min() > 0.3 and np.abs(cleaned[:, 0] - 1.0).min() < 0.03
+
+
+def soft_wall(bound: list[list[float]], half_at: float, at_sensor: float) -> SceneModel:
+    """A wall filling x >= ``half_at`` whose occupancy rises slowly along x, from ``at_sensor``
+    at x = 1 (where the sensor depth puts the surface) to 0.5 at ``half_at``: the soft field
+    whose 0.5 crossing lies behind the measured surface."""
+    slope = float(np.log(1.0 / at_sensor - 1.0)) / (100.0 * (half_at - 1.0))  # sigmoid(100 slope (1 - half_at)) = at_sensor
+    return analytic_scene(bound, lambda points: slope * (points[:, 0] - half_at))
+
+
+def test_the_sensor_depth_level_puts_a_soft_surface_at_the_measured_depth():
+    bound = [[0.0, -1.0, -1.0], [2.0, 1.0, 1.0]]
+    scene = soft_wall(bound, half_at=1.04, at_sensor=0.2)
+    rng = np.random.default_rng(0)
+    measured = np.c_[np.full(500, 1.0), rng.uniform(-0.9, 0.9, (500, 2))]
+    iso = sensor_depth_level(scene, None, measured)
+    assert iso.source == "sensor depth" and iso.points == 500 and iso.level == pytest.approx(0.2, abs=1e-4)
+    settings = MeshSettings(resolution=101)  # 2 cm between grid planes
+    x_auto = np.asarray(extract_mesh(scene, None, MeshSettings(resolution=101, level=iso.level)).vertices)[:, 0]
+    x_paper = np.asarray(extract_mesh(scene, None, MeshSettings(resolution=101, level=PAPER_LEVEL)).vertices)[:, 0]
+    assert np.abs(x_auto - 1.0).max() < 2e-3 and np.abs(x_paper - 1.04).max() < 2e-3
+    with pytest.raises(NicepipeError, match="needs a run's sensor depth"):
+        extract_mesh(scene, None, settings)  # "auto" cannot be resolved without the run
+
+
+def test_the_sensor_depth_level_reads_only_mapped_points_and_is_bounded():
+    bound = [[0.0, -1.0, -1.0], [2.0, 1.0, 1.0]]
+    rng = np.random.default_rng(1)
+    measured = np.c_[np.full(300, 1.0), rng.uniform(-0.9, 0.9, (300, 2))]
+    outside = measured + [5.0, 0.0, 0.0]  # beyond the bound: never read
+    iso = sensor_depth_level(soft_wall(bound, 1.04, 0.3), None, np.concatenate([measured, outside]))
+    assert iso.points == 300 and iso.level == pytest.approx(0.3, abs=1e-4)
+    empty = analytic_scene(bound, lambda points: torch.full((len(points),), -1.0))  # occupancy sigmoid(-100) everywhere
+    assert sensor_depth_level(empty, None, measured).level == LEVEL_RANGE[0]
+    few = sensor_depth_level(soft_wall(bound, 1.04, 0.3), None, measured[: MIN_POINTS - 1])
+    assert few.level == PAPER_LEVEL and "only 99 sensor-depth points" in few.note
+
+
+def test_mesh_level_parsing():
+    assert parse_level("auto") == "auto" and parse_level("AUTO") == "auto" and parse_level("0.3") == 0.3
+    for bad, message in (("1", "strictly between 0 and 1, got 1"), ("0", "strictly between 0 and 1, got 0"), ("half", "'auto' or a number")):
+        with pytest.raises(NicepipeError, match=message):
+            parse_level(bad)
