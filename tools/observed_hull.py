@@ -123,17 +123,10 @@ def depth_points(
     return np.concatenate(parts), frames
 
 
-def observed_hull(
-    camera: Camera,
-    poses: np.ndarray,
-    depth_of: Callable[[int], np.ndarray],
-    *,
-    stride: int = 5,
-    points_per_frame: int = 4000,
-    seed: int = 0,
-) -> ObservedHull:
-    """The hull of every finite camera centre of ``poses`` (N, 4, 4) and of :func:`depth_points`."""
-    points, frames = depth_points(camera, poses, depth_of, stride=stride, points_per_frame=points_per_frame, seed=seed)
+def observed_hull(camera: Camera, poses: np.ndarray, depth_of: Callable[[int], np.ndarray], **sample: int) -> ObservedHull:
+    """The hull of every finite camera centre of ``poses`` (N, 4, 4) and of :func:`depth_points`
+    (``sample``: its ``stride``, ``points_per_frame`` and ``seed``)."""
+    points, frames = depth_points(camera, poses, depth_of, **sample)
     return hull_of_run_points(poses, points, frames)
 
 
