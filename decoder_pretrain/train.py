@@ -606,8 +606,9 @@ def check_resumable(levels: list[str], config: TrainConfig, checkpoint_dir: Path
 
 
 def middle_checkpoint_can_be_remade(checkpoint_dir: Path, out_dir: Path, config: TrainConfig) -> bool:
-    """True when the fine level's middle checkpoint is missing but ``<out>/middle.pt`` was trained
-    with these settings and seed (the shipped weights, or a run whose checkpoints were deleted).
+    """True when ``<out>/middle.pt`` was trained with these settings and seed (the shipped weights,
+    or a run whose checkpoints were deleted) and the fine level's middle checkpoint is missing or
+    unfinished (:func:`_unfinished_middle_step`).
 
     The checkpoint the fine level reads is written at the end of the middle level's encoder phase
     (its encoder: what gives the fine crops their mid features); the grid-fitting phase after it
@@ -618,12 +619,28 @@ def middle_checkpoint_can_be_remade(checkpoint_dir: Path, out_dir: Path, config:
     it (session 27: the shipped ``middle.pt`` came from another CPU type than the AVX-512 EPYC
     that remade its checkpoint, README "Determinism")."""
     shipped = Path(out_dir) / "middle.pt"
-    if checkpoint_path(checkpoint_dir, "middle").is_file() or not shipped.is_file():
+    if not shipped.is_file():
         return False
     try:
-        return _has_middle_key(shipped, config)
+        if not _has_middle_key(shipped, config):
+            return False
     except NicepipeError:
         return False
+    return _unfinished_middle_step(checkpoint_dir, config) is not None
+
+
+def _unfinished_middle_step(checkpoint_dir: Path, config: TrainConfig) -> int | None:
+    """The step the middle checkpoint stopped at when it is missing (0) or an unfinished encoder
+    phase of these settings (an interrupted remake, or an interrupted middle run, which the
+    remake resumes); None when it is finished or of other settings."""
+    path = checkpoint_path(checkpoint_dir, "middle")
+    if not path.is_file():
+        return 0
+    try:
+        step = int(_load_checkpoint(path, "middle", config)["iteration"])
+    except NicepipeError:
+        return None
+    return step if step < config.levels["middle"].iterations else None
 
 
 def _why_middle_pt_was_not_used(out_dir: Path, config: TrainConfig) -> str:
@@ -858,11 +875,13 @@ def pretrain(
     }
     results: dict[str, LevelResult] = {}
     if remake_middle:
+        steps, done = config.levels["middle"].iterations, _unfinished_middle_step(checkpoint_dir, config)
         if say is not None:
-            say(f"{checkpoint_path(checkpoint_dir, 'middle')} is missing: running the middle level's encoder phase again "
-                f"({config.levels['middle'].iterations} steps) to make it; {Path(out_dir) / 'middle.pt'} is kept")
+            what = f"is missing: running the middle level's encoder phase again ({steps} steps)" if not done else (
+                f"stopped at step {done} of {steps}: resuming the middle level's encoder phase")
+            say(f"{checkpoint_path(checkpoint_dir, 'middle')} {what} to make it; {Path(out_dir) / 'middle.pt'} is kept")
         train_level("middle", config, pool, validation_batch("middle", config, held_out), out_dir, checkpoint_dir,
-                    device=device, stop_after=config.levels["middle"].iterations)
+                    resume=True, device=device, stop_after=steps)
     for level in order:
         middle = load_frozen_middle(checkpoint_dir, out_dir, config, device) if level == "fine" else None
         results[level] = train_level(level, config, pool, validation_batch(level, config, held_out), out_dir, checkpoint_dir,

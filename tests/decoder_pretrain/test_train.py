@@ -280,10 +280,11 @@ def test_fine_needs_the_middle_level(tmp_path):
         load_frozen_middle(tmp_path / "ckpt", tmp_path / "out", tiny_config())
 
 
-def test_fine_remakes_a_missing_middle_checkpoint_from_the_encoder_phase(tmp_path):
+def test_fine_remakes_a_missing_middle_checkpoint_from_the_encoder_phase(tmp_path, pools):
     """``--level fine`` beside a ``middle.pt`` of the same settings but no middle checkpoint (the
     shipped weights; a run whose checkpoints were deleted): the encoder phase is run again, gives
-    the checkpoint the full middle run wrote bit for bit, and ``middle.pt`` stays as it was."""
+    the checkpoint the full middle run wrote bit for bit, and ``middle.pt`` stays as it was; an
+    unfinished one is resumed to the same bits."""
     cfg = tiny_config(4, fit_steps=3)
     out, ckpt = tmp_path / "out", tmp_path / "ckpt"
     pretrain(["middle"], cfg, out, ckpt)
@@ -297,6 +298,16 @@ def test_fine_remakes_a_missing_middle_checkpoint_from_the_encoder_phase(tmp_pat
     assert remade["iteration"] == original["iteration"] == 4
     assert all(torch.equal(remade["encoder"][k], original["encoder"][k]) for k in original["encoder"])
     assert (out / "middle.pt").read_bytes() == shipped and results["fine"].weights == out / "fine.pt"
+    # an interrupted remake (or middle run) is resumed, not refused, and ends at the same bits
+    checkpoint_path(ckpt, "middle").unlink()
+    train_level("middle", cfg, pools[0], validation_batch("middle", cfg, pools[1]), out, ckpt, stop_after=2)  # the pretrain pools
+    assert middle_checkpoint_can_be_remade(ckpt, out, cfg)
+    said.clear()
+    pretrain(["fine"], cfg, out, ckpt, say=said.append)
+    assert len(said) == 1 and "middle.ckpt stopped at step 2 of 4: resuming the middle level's encoder phase" in said[0]
+    resumed = torch.load(checkpoint_path(ckpt, "middle"), weights_only=False)
+    assert resumed["iteration"] == 4 and all(torch.equal(resumed["encoder"][k], original["encoder"][k]) for k in original["encoder"])
+    assert not middle_checkpoint_can_be_remade(ckpt, out, cfg)  # finished: nothing to remake
     # a middle.pt of other settings (here another seed) is not remade from: the old error
     other = replace(cfg, seed=1)
     checkpoint_path(ckpt, "middle").unlink()
