@@ -29,7 +29,7 @@ from nicepipe.pipeline.observed import ObservedSpace
 from nicepipe.pipeline.scene import SceneModel
 
 PAPER_LEVEL = 0.5
-LEVEL_RANGE = (0.05, 0.95)  # an auto level is clipped to this: a field with no surface at all gives no mesh level
+LEVEL_RANGE = (0.05, 0.95)  # an auto level is clipped to this, away from the saturated ends of the occupancy
 MIN_POINTS = 100  # fewer mapped sensor-depth points than this: auto falls back to PAPER_LEVEL
 
 
@@ -44,7 +44,7 @@ class IsoLevel:
     note: str = ""  # why auto fell back to the paper's level, if it did
 
     def summary(self) -> dict:
-        out: dict = {"level": round(self.level, 4), "source": self.source}
+        out: dict = {"level": self.level, "source": self.source}  # unrounded: --level with it remakes the mesh
         if self.source == "sensor depth":
             out["points"] = self.points
             out["occupancy_quartiles"] = None if self.quartiles is None else [round(q, 4) for q in self.quartiles]
