@@ -226,8 +226,43 @@ def run_mesh(run_dir: Path, mesh_source: str) -> tuple[Path | None, str]:
         return None, f"run {run_dir} has no {path.name}; make it with `nicepipe baseline tsdf {run_dir}`"
     mesh = run_dir / "mesh.ply"
     if mesh.is_file():
-        return mesh, "mesh.ply"
+        return mesh, "mesh.ply" + mesh_made_how(run_dir, mesh)
     return None, f"run {run_dir} has no mesh.ply; make it with `nicepipe mesh {run_dir}`"
+
+
+def mesh_made_how(run_dir: Path, mesh: Path) -> str:
+    """How ``nicepipe mesh`` made the run's mesh, from ``<run>/mesh.json``, as " (...)" for the
+    report: the metrics depend on its level and hull. Says so when the record is missing or
+    describes another mesh (its vertex count differs from the file's)."""
+    from nicepipe.tools.iso_level import describe_level
+    from nicepipe.tools.meshing import MESH_INFO
+
+    try:
+        info = json.loads((Path(run_dir) / MESH_INFO).read_text())
+        level, hull, vertices = info["level"], info["observed_hull"], int(info["vertices"])
+    except FileNotFoundError:
+        return f" (no {MESH_INFO}: how it was made is not recorded)"
+    except (OSError, ValueError, KeyError, TypeError):
+        return f" ({MESH_INFO} is unreadable or older than session 33's mesh level: how it was made is not recorded)"
+    in_file = ply_vertex_count(mesh)
+    if in_file is not None and in_file != vertices:
+        return f" ({MESH_INFO} describes another mesh: {vertices} vertices, the file has {in_file})"
+    grid = f"{info['voxel_size_m']} m grid" if info.get("voxel_size_m") else f"{info.get('resolution')} grid points along the longest side"
+    return f" ({grid}, {describe_level(level)}, {'no observed hull' if hull is None else 'solid outside the observed hull'})"
+
+
+def ply_vertex_count(path: Path) -> int | None:
+    """The vertex count a PLY file's header declares (None when the header does not say)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return None
+    for line in head.split(b"end_header")[0].splitlines():
+        words = line.split()
+        if len(words) == 3 and words[:2] == [b"element", b"vertex"] and words[2].isdigit():
+            return int(words[2])
+    return None
 
 
 def reference_to_run_transform(ref_c2w: np.ndarray, est_c2w: np.ndarray, *, with_scale: bool = False) -> tuple[np.ndarray, float]:

@@ -42,7 +42,8 @@ def test_evaluate_run_writes_eval_folder(nicepipe, ws):
     assert r.exit_code == 0, r
     metrics = last_json(r.stdout)
     assert metrics["ate_rmse_cm"] is not None and metrics["accuracy_cm"] is not None and metrics["depth_l1_cm"] is not None
-    assert metrics["run"]["name"] == "base" and metrics["run"]["mesh_choice"] == "mesh.ply"
+    assert metrics["run"]["name"] == "base" and metrics["run"]["mesh_choice"].startswith("mesh.ply (48 grid points along the longest side, level ")
+    assert metrics["run"]["mesh_choice"].endswith(" sensor-depth points, solid outside the observed hull)")
     assert "ATE RMSE (cm)" in r.stdout and "report: " in r.stdout
     out = ws / "runs" / "base" / "eval"
     for name in ("trajectory.png", "ate_per_frame.png", "mesh_views.png"):

@@ -26,6 +26,7 @@ from nicepipe.tools.run_evaluation import (
     expand_run_arguments,
     normalise_mesh_source,
     open_run_folder,
+    ply_vertex_count,
     reference_to_run_transform,
     run_mesh,
     run_poses,
@@ -45,6 +46,20 @@ def ws(tmp_path_factory):
 @pytest.fixture
 def own_ws(ws, tmp_path):
     return private_workspace(ws, tmp_path)
+
+
+def test_the_evaluated_mesh_says_how_it_was_made_and_when_its_record_is_not_its_own(own_ws):
+    run = copy_run(own_ws, "made")
+    info = json.loads((run / "mesh.json").read_text())
+    assert ply_vertex_count(run / "mesh.ply") == info["vertices"] > 0
+    mesh, how = run_mesh(run, "slam")
+    assert mesh == run / "mesh.ply" and how.startswith("mesh.ply (48 grid points along the longest side, level ")
+    (run / "mesh.json").write_text(json.dumps(info | {"vertices": info["vertices"] + 1}))  # mesh.ply replaced by hand since
+    assert run_mesh(run, "slam")[1] == f"mesh.ply (mesh.json describes another mesh: {info['vertices'] + 1} vertices, the file has {info['vertices']})"
+    (run / "mesh.json").write_text(json.dumps({k: v for k, v in info.items() if k != "level"}))  # written before the level existed
+    assert "older than session 33's mesh level" in run_mesh(run, "slam")[1]
+    (run / "mesh.json").unlink()
+    assert run_mesh(run, "slam")[1] == "mesh.ply (no mesh.json: how it was made is not recorded)"
 
 
 def test_open_run_folder_reads_the_run(ws):
