@@ -36,6 +36,7 @@ from nicepipe.tools.run_evaluation import (
 
 EDGE = 0.25  # culling subdivision (m): coarser than the default 10 cm, to keep the tests fast
 FAST = EvaluationSettings(n_samples=20_000, depth_views=3, culling_max_edge=EDGE)
+EXACT_MESH = "mesh.ply (no mesh.json: how it was made is not recorded)"  # make_exact's mesh.ply is the ground truth's
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +82,7 @@ def test_exact_run_scores_zero_and_writes_every_output(own_ws):
     assert r["completion_ratio_pct"] == 100.0 and r["depth_l1_cm"] == pytest.approx(0.0, abs=1e-6)
     assert r["unavailable"] == {} and r["ground_truth"]["kind"] == "ground truth"
     assert r["settings"]["culling"]["subdivided"] == ["ground truth", "reconstruction"]
-    assert r["ground_truth"]["mesh"].endswith(f"{SCENE}/gt_mesh.ply") and r["run"]["mesh_choice"] == "mesh.ply"
+    assert r["ground_truth"]["mesh"].endswith(f"{SCENE}/gt_mesh.ply") and r["run"]["mesh_choice"] == EXACT_MESH
     for name in ("trajectory.png", "ate_per_frame.png", "mesh_views.png"):
         assert is_png_with_content(run / "eval" / name), name
     saved = json.loads((run / "eval" / "metrics.json").read_text())
@@ -99,7 +100,7 @@ def test_evaluation_culls_mesh_ply_itself_and_cull_makes_the_same_culling(own_ws
     assert info["protocol"] == "nice-slam" and info["cameras"] == "ground truth at the trajectory's timestamps"
     assert run_mesh(run, "slam")[0] == run / "mesh.ply"  # never the pre-culled copy
     ev = evaluate_run(run, FAST, workspace=own_ws)
-    assert ev.result["run"]["mesh_choice"] == "mesh.ply"
+    assert ev.result["run"]["mesh_choice"] == EXACT_MESH
     assert len(ev.outcome.rec_mesh.faces) == summary["faces_out"]  # the very culling nicepipe cull wrote
     (run / "mesh.ply").unlink()
     path, reason = run_mesh(run, "slam")
@@ -137,7 +138,7 @@ def test_an_exact_run_culled_first_still_scores_zero(own_ws, protocol):
     run = make_exact(own_ws / "runs" / "base", own_ws)
     cull_run(run, protocol=protocol, max_edge=EDGE)
     r = evaluate_run(run, FAST, workspace=own_ws, protocol=protocol).result
-    assert r["run"]["mesh_choice"] == "mesh.ply"
+    assert r["run"]["mesh_choice"] == EXACT_MESH
     assert r["accuracy_cm"] == 0.0 and r["completion_cm"] == 0.0 and r["completion_ratio_pct"] == 100.0
 
 

@@ -103,7 +103,7 @@ def make_exact(run: Path, ws: Path) -> Path:
     t, c2w, gt_mesh = ground_truth(ws)
     write_tum_trajectory(run / "trajectory.txt", t, c2w)
     shutil.copy(gt_mesh, run / "mesh.ply")
-    for stale in ("mesh_culled.ply", "mesh_culled.json"):
+    for stale in ("mesh_culled.ply", "mesh_culled.json", "mesh.json"):  # mesh.json described the meshed field
         (run / stale).unlink(missing_ok=True)
     return run
 
