@@ -150,9 +150,10 @@ def run_depth_points(run: LoadedRun, remedy: str) -> tuple[np.ndarray, int]:
         return depth_points(seq.camera, run.poses, lambda i: seq.depth(int(run.frames[i])), seed=run.config.seed)
 
 
-def run_observed_hull(run: LoadedRun, sample: tuple[np.ndarray, int] | None = None) -> ObservedHull:
-    """:func:`observed_hull` of a run (``sample``: its :func:`run_depth_points`, if already read)."""
-    points, frames = sample if sample is not None else run_depth_points(run, "the observed hull needs its depth (or mesh with --no-hull)")
+def run_observed_hull(run: LoadedRun, sample: tuple[np.ndarray, int]) -> ObservedHull:
+    """:func:`observed_hull` of a run from its :func:`run_depth_points` ``sample``, which the mesh
+    level reads too."""
+    points, frames = sample
     try:
         return hull_of_run_points(run.poses, points, frames)
     except NicepipeError as exc:
