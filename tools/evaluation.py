@@ -7,7 +7,8 @@ function, so every route produces the same ``metrics.json``, plots and report.
 ``metrics.json`` is one flat object of metric values (``ate_rmse_cm``, ``accuracy_cm``, ...;
 ``null`` where a metric could not be computed) plus ``settings`` (everything that produced
 the numbers: alignment, association, samples, thresholds, culling protocol, seed), ``inputs``
-(the files) and ``unavailable`` (metric group -> the reason it is missing).
+(the files), ``unavailable`` (metric group -> the reason it is missing) and ``warnings`` (lines
+about inputs that make the numbers mean less than they seem: :func:`reference_warnings`).
 """
 
 from __future__ import annotations
@@ -316,6 +317,30 @@ def ground_truth_trajectory(
         return seq.timestamps.copy(), seq.poses.copy(), f"{sequence} (poses)"
 
 
+def reference_warnings(inputs: EvaluationInputs, *, culled_with_truth: bool) -> list[str]:
+    """Warnings for a nicepipe reference given where a ground truth goes (``--gt-mesh``,
+    ``--gt-trajectory``). A reference lives in its own world frame, a few centimetres and a
+    degree or two from the estimate's even where both start at the identity (each drifts its
+    own way), so its mesh reads that offset as reconstruction error, and its cameras cull the
+    estimate's mesh in the wrong place (``co-slam``'s 3 cm tolerance cuts real surface). The
+    trajectory metrics align the frames, so they are not warned about."""
+    from nicepipe.tools.references import reference_of_file
+
+    remedy = "evaluate the run with `nicepipe evaluate RUN --reference {method}`, which moves the reference into the run's frame first"
+    warnings = []
+    for path, role, used in ((inputs.gt_mesh, "--gt-mesh", inputs.mesh is not None),
+                             (inputs.gt_trajectory, "--gt-trajectory", culled_with_truth)):
+        summary = reference_of_file(path) if used and path is not None else None
+        if summary is None:
+            continue
+        of = f" of {summary['dataset']}/{summary['scene']}" if summary.get("dataset") and summary.get("scene") else ""
+        what = f"{role} {path} is the {summary['method']} reference{of}, not a ground truth: it lives in its own world frame, so "
+        what += ("the distance between the two frames reads as reconstruction error" if role == "--gt-mesh"
+                 else "its cameras cull the reconstructed mesh where the reference, not the estimate, put the surface")
+        warnings.append(f"{what}; {remedy.format(method=summary['method'])}")
+    return warnings
+
+
 def evaluate_files(inputs: EvaluationInputs, settings: EvaluationSettings = EvaluationSettings(), *, show_progress: bool = True) -> EvaluationOutcome:
     """Every metric the inputs allow, as one result dict (module docstring for its layout).
 
@@ -330,6 +355,7 @@ def evaluate_files(inputs: EvaluationInputs, settings: EvaluationSettings = Eval
     result: dict = {key: None for key in TRAJECTORY_KEYS + RECONSTRUCTION_KEYS}
     unavailable: dict[str, str] = {}
     all_settings: dict = {"seed": settings.seed}
+    culled_with_truth = False  # culled with the cameras of the ground truth (rather than the estimate's)
     result["inputs"] = {k: (None if v is None else str(v)) for k, v in vars(inputs).items()}
     outcome = EvaluationOutcome(result)
 
@@ -376,6 +402,7 @@ def evaluate_files(inputs: EvaluationInputs, settings: EvaluationSettings = Eval
             gt, rec = dense["ground truth"] or gt, dense["reconstruction"] or rec
             cull_truth = ground_truth if settings.culling_cameras == "ground-truth" else None
             cams, cameras = culling_cameras(Path(inputs.trajectory), Path(inputs.sequence), cull_truth, max_dt=settings.max_dt)
+            culled_with_truth = cameras["cameras"] != "estimate"
             with cams:
                 rec = cams.cull(rec, protocol, show_progress=show_progress)
                 gt = cams.cull(gt, protocol, show_progress=show_progress)
@@ -398,6 +425,7 @@ def evaluate_files(inputs: EvaluationInputs, settings: EvaluationSettings = Eval
         raise NicepipeError("nothing to evaluate: " + unavailable["reconstruction"] + "; " + unavailable["trajectory"])
     result["settings"] = all_settings
     result["unavailable"] = unavailable
+    result["warnings"] = reference_warnings(inputs, culled_with_truth=culled_with_truth) if "reconstruction" not in unavailable else []
     return outcome
 
 

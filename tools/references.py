@@ -36,6 +36,9 @@ from nicepipe.pipeline.workspace import ensure_writable_dir, references_dir
 
 log = logging.getLogger(__name__)
 
+REFERENCE_METHODS = ("redwood", "colmap")
+"""The reference methods (``nicepipe reference redwood|colmap``), each its folder's name."""
+
 
 def _jsonable(value: Any) -> Any:
     if isinstance(value, dict):
@@ -121,6 +124,22 @@ class ReferenceResult:
         out = np.full((n_frames, 4, 4), np.nan)
         out[self.frame_indices] = self.c2w
         return out
+
+
+def reference_of_file(path: Path) -> dict | None:
+    """The ``summary.json`` of the reference whose ``trajectory.txt`` or ``mesh.ply`` ``path`` is,
+    else None. Evaluation asks, because a reference lives in its own world frame: given as a
+    ground truth it must first be moved into the estimate's (run mode's ``--reference`` does)."""
+    path = Path(path)
+    if path.name not in ("trajectory.txt", "mesh.ply") or path.parent.name not in REFERENCE_METHODS:
+        return None
+    try:
+        summary = json.loads((path.parent / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(summary, dict) or summary.get("method") != path.parent.name:
+        return None
+    return summary
 
 
 def write_reference(

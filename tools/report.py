@@ -1,7 +1,7 @@
 """Human-readable summaries of evaluation results: terminal tables and ``report.md``.
 
 Results are the flat dicts of :mod:`nicepipe.tools.evaluation` (metric name -> value or None,
-plus ``settings``, ``inputs`` and ``unavailable``). The multi-run table gives the mean and
+plus ``settings``, ``inputs``, ``unavailable`` and ``warnings``). The multi-run table gives the mean and
 standard deviation per metric, as the paper's averages over 5 runs need.
 """
 
@@ -91,6 +91,9 @@ def markdown_report(result: dict, images: Sequence[str] = (), *, title: str = "n
     if unavailable:
         lines += ["", "## Unavailable", ""]
         lines += [f"- {group}: {reason}" for group, reason in unavailable.items()]
+    if result.get("warnings"):
+        lines += ["", "## Warnings", ""]
+        lines += [f"- {line}" for line in result["warnings"]]
     if images:
         lines += ["", "## Figures", ""]
         lines += [f"![{Path(img).stem}]({img})" for img in images]

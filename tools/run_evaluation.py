@@ -42,6 +42,7 @@ import numpy as np
 from nicepipe.atomic import write_text_atomic
 from nicepipe.errors import NicepipeError
 from nicepipe.tools.culling import CULLING_MAX_EDGE
+from nicepipe.tools.references import REFERENCE_METHODS
 from nicepipe.tools.evaluation import (
     DEFAULT_MAX_DT,
     EvaluationInputs,
@@ -56,7 +57,6 @@ from nicepipe.tools.evaluation import (
 if TYPE_CHECKING:
     from nicepipe.datasets.store import Sequence
 
-REFERENCE_METHODS = ("redwood", "colmap")
 TSDF_PREFIX = "baseline_tsdf_"
 CULLED_MESH = "mesh_culled.ply"
 CULLED_INFO = "mesh_culled.json"

@@ -83,6 +83,8 @@ def evaluate(obj, runs, trajectory, gt_trajectory, mesh, gt_mesh, sequence, prot
     for group, reason in result["unavailable"].items():
         if group == "reconstruction" and mesh is not None or group == "trajectory" and trajectory is not None:
             click.echo(f"nicepipe: warning: {group} metrics unavailable: {reason}", err=True)
+    for line in result["warnings"]:
+        click.echo(f"nicepipe: warning: {line}", err=True)
     click.echo(terminal_table(result))
     if out_dir is not None:
         click.echo(f"report: {out_dir / 'report.md'}")
@@ -106,6 +108,8 @@ def _evaluate_runs(obj, runs, settings, *, gt_trajectory, gt_mesh, protocol, out
         result = ev.result
         for group, reason in result["unavailable"].items():
             click.echo(f"nicepipe: warning: {ev.run.name}: {group} metrics unavailable: {reason}", err=True)
+        for line in result["warnings"]:
+            click.echo(f"nicepipe: warning: {ev.run.name}: {line}", err=True)
         if not several:
             click.echo(terminal_table(result))
         click.echo(f"report: {ev.out_dir / 'report.md'}")

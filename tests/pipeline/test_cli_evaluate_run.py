@@ -110,6 +110,12 @@ def test_evaluate_against_reference(nicepipe, ws):
     report = (run / "eval_redwood" / "report.md").read_text()
     assert "against the redwood reference (not ground truth)" in report and "There is no ground truth here" in report
     assert not (run / "eval").exists()  # the ground-truth evaluation is not overwritten
+    assert "warning" not in r.stderr
+    # the same reference given as a ground truth: evaluated as asked, with a warning per misused file
+    r = nicepipe("evaluate", "base", "--gt-mesh", folder / "mesh.ply", "--gt-trajectory", folder / "trajectory.txt", *LIGHT, ws=ws)
+    assert r.exit_code == 0, r
+    warned = [line for line in r.stderr.splitlines() if line.startswith("nicepipe: warning: base: --gt-")]
+    assert len(warned) == 2 and all("--reference redwood" in line for line in warned)
 
 
 def test_run_without_checkpoints(nicepipe, ws):

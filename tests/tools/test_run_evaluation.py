@@ -19,6 +19,7 @@ from nicepipe.datasets.trajectory_files import read_tum_trajectory, write_tum_tr
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline import poses
 from nicepipe.tools.evaluation import EvaluationSettings
+from nicepipe.tools.references import reference_of_file
 from nicepipe.tools.run_evaluation import (
     cull_run,
     eval_dir_name,
@@ -174,6 +175,40 @@ def test_reference_in_another_frame_is_moved_into_the_run_frame(own_ws):
     assert r["inputs"]["gt_trajectory"] == str(folder / "trajectory.txt") and r["inputs"]["gt_mesh"] == str(folder / "mesh.ply")
     report = (ev.out_dir / "report.md").read_text()
     assert "redwood reference (not ground truth)" in report and "There is no ground truth here" in report
+    assert r["warnings"] == [] and "## Warnings" not in report
+
+
+def test_a_reference_given_as_the_ground_truth_is_warned_about(own_ws):
+    run = make_exact(own_ws / "runs" / "base", own_ws)
+    folder = write_reference(own_ws, "redwood", poses.look_at([1.0, -2.0, 0.5], [0.0, 1.0, 2.0]))
+    ev = evaluate_run(run, FAST, gt_mesh=folder / "mesh.ply", gt_trajectory=folder / "trajectory.txt")
+    mesh_line, cameras_line = ev.result["warnings"]
+    assert mesh_line.startswith(f"--gt-mesh {folder / 'mesh.ply'} is the redwood reference of replica/{SCENE}, not a ground truth")
+    assert "reads as reconstruction error" in mesh_line
+    assert cameras_line.startswith(f"--gt-trajectory {folder / 'trajectory.txt'} is the redwood reference")
+    assert "its cameras cull the reconstructed mesh" in cameras_line
+    assert all(line.endswith("`nicepipe evaluate RUN --reference redwood`, which moves the reference into the run's frame first")
+               for line in ev.result["warnings"])
+    assert "## Warnings" in (ev.out_dir / "report.md").read_text()
+    # a copy outside the reference folder is not taken for one, and neither is the true ground truth
+    shutil.copy(folder / "mesh.ply", own_ws / "elsewhere.ply")
+    assert evaluate_run(run, FAST, gt_mesh=own_ws / "elsewhere.ply").result["warnings"] == []
+    assert evaluate_run(run, FAST).result["warnings"] == []
+
+
+def test_reference_of_file_needs_a_method_folder_with_its_summary(tmp_path):
+    folder = tmp_path / "references" / "tum" / "fr1" / "colmap"
+    folder.mkdir(parents=True)
+    (folder / "mesh.ply").write_text("")
+    assert reference_of_file(folder / "mesh.ply") is None  # no summary.json
+    (folder / "summary.json").write_text("{not json")
+    assert reference_of_file(folder / "mesh.ply") is None
+    (folder / "summary.json").write_text(json.dumps({"method": "redwood"}))  # another method's summary
+    assert reference_of_file(folder / "mesh.ply") is None
+    (folder / "summary.json").write_text(json.dumps({"method": "colmap", "scene": "fr1"}))
+    assert reference_of_file(folder / "mesh.ply") == {"method": "colmap", "scene": "fr1"}
+    assert reference_of_file(folder / "trajectory.txt")["method"] == "colmap"
+    assert reference_of_file(folder / "log.txt") is None and reference_of_file(tmp_path / "mesh.ply") is None
 
 
 def test_reference_to_run_transform_with_scale():

@@ -125,7 +125,7 @@ def write_reference(ws: Path, method: str, T: np.ndarray) -> Path:
     mesh = trimesh.load(gt_mesh, force="mesh", process=False)
     mesh.apply_transform(T_inv)
     save_mesh(mesh, folder / "mesh.ply")
-    (folder / "summary.json").write_text(json.dumps({"method": method}))
+    (folder / "summary.json").write_text(json.dumps({"method": method, "dataset": "replica", "scene": SCENE}))
     return folder
 
 
