@@ -27,7 +27,7 @@ from nicepipe.tools import metrics
 from nicepipe.tools.culling import CULLING_MAX_EDGE
 from nicepipe.tools.mesh_sampling import sample_surface
 from nicepipe.progress import progress
-from nicepipe.tools.views import DEFAULT_VIEW_CAMERA, MeshRaycaster, iter_views
+from nicepipe.tools.views import DEFAULT_VIEW_CAMERA, MeshRaycaster, ViewSamplingError, iter_views
 
 ALIGNMENTS = ("se3", "sim3")
 DEFAULT_MAX_DT = 0.01  # s; evo's default association window (TUM ground truth runs at 100 Hz)
@@ -175,7 +175,8 @@ def evaluate_reconstruction(
     """Accuracy, completion (cm), completion ratio (% of ground-truth samples within
     ``threshold`` m) from ``n_samples`` surface samples per mesh, and depth L1 (cm) over
     ``depth_views`` random views (0 skips it); meshes are expected already culled. Returns the
-    numbers with their ``settings``.
+    numbers with their ``settings``, and ``depth_l1_unavailable`` (the reason) where too few
+    views see enough of the ground truth (:class:`~nicepipe.tools.views.ViewSamplingError`).
     """
     if threshold <= 0:
         raise NicepipeError(f"completion-ratio threshold must be positive, got {threshold}")
@@ -211,11 +212,14 @@ def evaluate_reconstruction(
         gt_cast = MeshRaycaster(gt_mesh)
         rec_cast = MeshRaycaster(rec_mesh)
         views = iter_views(gt_cast, gt_pts, depth_views, camera=DEFAULT_VIEW_CAMERA, seed=seed + 1, min_coverage=min_coverage)
-        errors = [
-            metrics.depth_l1(rec_cast.depth(DEFAULT_VIEW_CAMERA, c2w), gt_depth)
-            for c2w, gt_depth in progress(views, total=depth_views, desc="depth L1", unit="view")
-        ]
-        out["depth_l1_cm"] = 100.0 * float(np.mean(errors))
+        try:
+            errors = [
+                metrics.depth_l1(rec_cast.depth(DEFAULT_VIEW_CAMERA, c2w), gt_depth)
+                for c2w, gt_depth in progress(views, total=depth_views, desc="depth L1", unit="view")
+            ]
+            out["depth_l1_cm"] = 100.0 * float(np.mean(errors))
+        except ViewSamplingError as exc:
+            out["depth_l1_unavailable"] = str(exc)
         settings["depth_view_camera"] = DEFAULT_VIEW_CAMERA.as_dict()
         settings["depth_view_min_coverage"] = min_coverage
         settings["depth_view_rule"] = "eye uniform in the ground-truth bounding box (10% margin), looking at a ground-truth sample; resampled below min coverage"
@@ -418,6 +422,8 @@ def evaluate_files(inputs: EvaluationInputs, settings: EvaluationSettings = Eval
             seed=settings.seed, icp=settings.icp,
         )
         all_settings["reconstruction"] = rec_result.pop("settings")
+        if "depth_l1_unavailable" in rec_result:
+            unavailable["depth_l1"] = rec_result.pop("depth_l1_unavailable")
         result.update(rec_result)
         outcome.rec_mesh, outcome.gt_mesh = rec, gt
 

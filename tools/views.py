@@ -104,6 +104,12 @@ def _up_vector(view_dir: np.ndarray, up_axis: int) -> np.ndarray:
     return up
 
 
+class ViewSamplingError(NicepipeError):
+    """Too few candidate views see enough of the ground truth (an open scene: a reference of a
+    real sequence, a culled mesh with large holes). Evaluation reports depth L1 as unavailable
+    and keeps the other metrics."""
+
+
 def iter_views(
     gt: MeshRaycaster,
     targets: np.ndarray,
@@ -126,6 +132,9 @@ def iter_views(
     It is kept only if the ground-truth render covers at least ``min_coverage`` of the pixels
     (see the module docstring), so every kept view sees seen geometry only. The acceptance
     render is handed out with the pose, so callers need not render the ground truth again.
+    Raises :class:`ViewSamplingError` after ``max_tries_per_view * n_views`` tries, or as soon as
+    1000 tries have accepted fewer than one in ``max_tries_per_view`` (the limit would be reached
+    all the same, minutes later for 1000 views).
     """
     targets = np.asarray(targets, dtype=np.float64)
     if len(targets) == 0:
@@ -138,8 +147,8 @@ def iter_views(
     tries = 0
     limit = max_tries_per_view * n_views
     while accepted < n_views:
-        if tries >= limit:
-            raise NicepipeError(
+        if tries >= limit or tries >= 1000 and accepted * max_tries_per_view < tries:
+            raise ViewSamplingError(
                 f"found only {accepted} of {n_views} views with ground-truth coverage >= {min_coverage:.0%} "
                 f"after {tries} tries: is the ground-truth mesh a closed room, or is min_coverage too high?"
             )

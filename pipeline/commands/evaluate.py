@@ -81,7 +81,7 @@ def evaluate(obj, runs, trajectory, gt_trajectory, mesh, gt_mesh, sequence, prot
         write_outputs(outcome, out_dir)
     result = to_jsonable(outcome.result)
     for group, reason in result["unavailable"].items():
-        if group == "reconstruction" and mesh is not None or group == "trajectory" and trajectory is not None:
+        if group in ("reconstruction", "depth_l1") and mesh is not None or group == "trajectory" and trajectory is not None:
             click.echo(f"nicepipe: warning: {group} metrics unavailable: {reason}", err=True)
     for line in result["warnings"]:
         click.echo(f"nicepipe: warning: {line}", err=True)

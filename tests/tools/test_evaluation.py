@@ -20,6 +20,7 @@ from nicepipe.tools.evaluation import (
     write_outputs,
 )
 from nicepipe.tools.mesh_sampling import save_mesh
+from nicepipe.tools.views import ViewSamplingError
 
 
 def room() -> trimesh.Trimesh:
@@ -180,3 +181,21 @@ def test_views_that_see_unseen_space_are_resampled():
     with pytest.raises(NicepipeError, match="found only 0 of 2 views"):
         sample_views(MeshRaycaster(tile), tile.vertices, 2, bounds=np.array([[-2, -2, 0.5], [2, 2, 2]]), margin=0.0,
                      min_coverage=0.5, max_tries_per_view=5)
+    # with many views asked, a hopeless acceptance rate stops the search after 1000 tries
+    with pytest.raises(ViewSamplingError, match="found only 0 of 1000 views .* after 1000 tries"):
+        sample_views(MeshRaycaster(tile), tile.vertices, 1000, bounds=np.array([[-2, -2, 0.5], [2, 2, 2]]), margin=0.0,
+                     min_coverage=0.5)
+
+
+def test_an_open_ground_truth_leaves_only_depth_l1_unavailable(tmp_path):
+    """A reference of a real sequence is an open scene: few views see it whole, and the other
+    reconstruction metrics must still be reported."""
+    tile = floor(0.1)
+    r = evaluate_reconstruction(tile, tile, n_samples=2000, depth_views=5, seed=0)
+    assert r["accuracy_cm"] == 0.0 and r["depth_l1_cm"] is None and "views with ground-truth coverage" in r["depth_l1_unavailable"]
+    save_mesh(tile, tmp_path / "tile.ply")
+    outcome = evaluate_files(EvaluationInputs(mesh=tmp_path / "tile.ply", gt_mesh=tmp_path / "tile.ply"),
+                             EvaluationSettings(n_samples=2000, depth_views=5))
+    result = outcome.result
+    assert result["completion_cm"] == 0.0 and result["depth_l1_cm"] is None
+    assert list(result["unavailable"]) == ["trajectory", "depth_l1"] and "depth_l1_unavailable" not in result
