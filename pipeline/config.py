@@ -203,6 +203,12 @@ class MappingConfig:
     """the latest keyframes outside the window that the test also compares with (references
     only, not fitted): an object moving with the camera hides the same background in every
     window frame, and only older views saw behind it"""
+    final_iters: int = 0
+    """after mapping the last frame, this many more iterations over every keyframe and the last
+    frame together, their poses fixed (with ``frustum_selection``, the features inside any of
+    their frustums trainable): the per-frame calls leave
+    the field under-fitted where few of them saw it, and a mesh is cut from that field. 0: none,
+    as the paper"""
 
 
 @dataclass(frozen=True)

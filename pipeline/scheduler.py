@@ -52,6 +52,8 @@ class FrameRecord:
     mapped: bool = False
     map_loss: float | None = None
     map_seconds: float = 0.0
+    final_map_loss: float | None = None  # last frame with mapping.final_iters: the refinement's last loss
+    final_map_seconds: float | None = None
     moving_pixels: int | None = None  # mapped frames: pixels left out of mapping (mapping.reject_moving)
     moving_pixels_tracking: int | None = None  # pixels left out of tracking (tracking.reject_moving)
     moving_pixel_list: list[list[int]] | None = None  # their (u, v), with tracking.log_rejected
@@ -63,7 +65,7 @@ class FrameRecord:
         def clean(v):  # noqa: ANN001, ANN202
             return None if isinstance(v, float) and not math.isfinite(v) else v
 
-        optional = ("rejected_pixels", "moving_pixel_list")
+        optional = ("rejected_pixels", "moving_pixel_list", "final_map_loss", "final_map_seconds")
         return json.dumps({k: clean(v) for k, v in self.__dict__.items() if not (k in optional and v is None)})
 
 
@@ -158,6 +160,8 @@ class Scheduler:
                 rec.warnings.append(f"frame {j}: only {frame.valid_fraction:.1%} valid depth, not mapped")
             else:
                 self._map(j, frame, rec)
+        if j == len(self.frames) - 1 and cfg.mapping.final_iters > 0:
+            self._refine_map(j, frame, rec)
         return rec
 
     def _track(self, j: int, frame: FrameTensors, rec: FrameRecord) -> np.ndarray:
@@ -328,6 +332,26 @@ class Scheduler:
             self.keyframes.add(j)
             rec.keyframe = True
         self._forget_frames()
+
+    def _refine_map(self, j: int, last: FrameTensors, rec: FrameRecord) -> None:
+        """``mapping.final_iters`` over every keyframe and frame ``j`` (the last, if it has
+        enough depth), poses fixed. Part of the last frame's step, so its checkpoint holds the
+        refined map and a resume redoes both together."""
+        cfg = self.config.mapping
+        ids = sorted(set(self.keyframes.indices) | ({j} if last.valid_fraction >= self.config.tracking.min_valid_depth else set()))
+        frames = [last if k == j else self.frame(k) for k in ids]
+        masks = None
+        if cfg.frustum_selection:  # what some of these frames saw, by the per-frame calls' rule
+            masks = {}
+            for level in ("middle", "fine", "color"):
+                grid = getattr(self.scene.grids, level)
+                seen = [frustum_mask(grid, self.camera, self.poses[k], f.depth, cfg.frustum_depth_margin) for k, f in zip(ids, frames)]
+                masks[level] = torch.stack(seen).any(dim=0)
+        result = map_window(
+            self.scene, self.camera, frames, {k: self.poses[k] for k in ids}, cfg, self.config.sampling, self.generator,
+            iters=cfg.final_iters, frustum=masks, perturb=cfg.perturb,
+        )
+        rec.final_map_loss, rec.final_map_seconds = result.loss_last, result.seconds
 
     # ------------------------------------------------------------------ the loop
     def run(

@@ -258,6 +258,45 @@ def test_same_seed_same_trajectory_and_resume(static_seq, tmp_path):
     assert (c / "trajectory.txt").read_text() != ta  # the seed matters
 
 
+def keyframe_depth_error_cm(run: Path, seq_path: Path) -> float:
+    """Mean |rendered - measured| depth over 300 pixels of each keyframe, at its estimated pose."""
+    from nicepipe.pipeline.pixels import frame_rays, sample_pixels
+    from nicepipe.pipeline.render import render_rays
+    from nicepipe.pipeline.run_folder import load_run
+
+    loaded = load_run(run)
+    seq = Sequence(seq_path)
+    errors = []
+    for k in loaded.keyframes:
+        frame = FrameTensors.from_arrays(k, seq.rgb(loaded.frames[k]), seq.depth(loaded.frames[k]), "cpu")
+        u, v = sample_pixels(frame.depth, 300, 0, torch.Generator().manual_seed(k))
+        rays = frame_rays(seq.camera, frame, torch.as_tensor(loaded.poses[k], dtype=torch.float32), u, v)
+        with torch.no_grad():
+            out = render_rays(loaded.scene, rays, stage="color", with_coarse=False, sampling=loaded.config.sampling)
+        errors.append((out.depth - rays.depth).abs())
+    return 100.0 * float(torch.cat(errors).mean())
+
+
+def test_final_refinement_fits_the_keyframes_better_and_resumes_to_the_same_bits(static_seq, tmp_path):
+    plain, refined, resumed = tmp_path / "plain", tmp_path / "refined", tmp_path / "resumed"
+    frames = list(range(12))
+    run_slam(static_seq, plain, frames=frames)
+    run_slam(static_seq, refined, "mapping.final_iters=60", frames=frames)
+    # tracking and the per-frame mapping are untouched; only the last step adds the refinement
+    assert (plain / "trajectory.txt").read_text() == (refined / "trajectory.txt").read_text()
+    last = log_rows(refined)[-1]
+    assert last["frame"] == 11 and last["final_map_seconds"] > 0 and np.isfinite(last["final_map_loss"])
+    assert "final_map_loss" not in log_rows(plain)[-1]
+    before, after = keyframe_depth_error_cm(plain, static_seq), keyframe_depth_error_cm(refined, static_seq)
+    assert after < 0.95 * before, (before, after)  # measured: 1.24 -> 1.10 cm
+    # a run stopped before its last frame redoes the refinement with it, to the same bits
+    run_slam(static_seq, resumed, "mapping.final_iters=60", frames=frames, stop_after=7)
+    reconstruct(static_seq, resumed, None, resume=True)
+    a = torch.load(sorted(checkpoint_dir(refined).iterdir())[-1], weights_only=False)["scene"]
+    b = torch.load(sorted(checkpoint_dir(resumed).iterdir())[-1], weights_only=False)["scene"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_frustum_selection_leaves_other_features_bit_identical(tmp_path):
     seq_path = make_sequence(tmp_path, "small", 6)
     seq = Sequence(seq_path)
