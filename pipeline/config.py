@@ -206,9 +206,8 @@ class MappingConfig:
     final_iters: int = 0
     """after mapping the last frame, this many more iterations over every keyframe and the last
     frame together, their poses fixed (with ``frustum_selection``, the features inside any of
-    their frustums trainable): the per-frame calls leave
-    the field under-fitted where few of them saw it, and a mesh is cut from that field. 0: none,
-    as the paper"""
+    their frustums trainable): the per-frame calls leave the field under-fitted, and a mesh is
+    cut from that field (README, "Status of the meshes", session 34). 0: none, as the paper"""
 
 
 @dataclass(frozen=True)
@@ -269,7 +268,7 @@ _LOWER_BOUNDS: dict[str, tuple[float, str]] = {
     "mapping.lr_fine": (0, ">="), "mapping.lr_color": (0, ">="), "mapping.lr_color_decoder": (0, ">="),
     "mapping.lr_pose": (0, ">="), "mapping.ba_after_keyframes": (0, ">="), "mapping.middle_ratio": (0, ">="),
     "mapping.color_weight": (0, ">="), "mapping.frustum_depth_margin": (0, ">="), "mapping.moving_margin": (0, ">="),
-    "mapping.moving_keyframes": (0, ">="),
+    "mapping.moving_keyframes": (0, ">="), "mapping.final_iters": (0, ">="),
 }
 
 

@@ -53,6 +53,7 @@ def test_inherit_from(tmp_path):
         ("tracking.optimizer=sgd", "tracking.optimizer: expected adam or lm"),
         ("tracking.gap_start=guess", "tracking.gap_start: expected icp, odometry or last"),
         ("mapping.after_gap_iters=-1", "mapping.after_gap_iters must be >= 0, got -1"),
+        ("mapping.final_iters=-1", "mapping.final_iters must be >= 0, got -1"),
         ("checkpoint_every=0", "checkpoint_every must be >= 1, got 0"),
         ("mapping.keyframe_every=0", "mapping.keyframe_every must be >= 1, got 0"),
         ("tracking.pixels=-10", "tracking.pixels must be >= 1, got -10"),
