@@ -16,6 +16,7 @@ outside the current frustum stay bit-identical (grids.FeatureGrid.set_trainable)
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -103,12 +104,14 @@ def map_window(
     frustum: dict[str, Tensor] | None = None,
     perturb: bool = False,
     references: list[tuple[Tensor, np.ndarray]] = (),
+    on_iteration: Callable[[float], None] | None = None,
 ) -> MappingResult:
     """Optimise ``scene`` over ``window`` (the last entry is the current frame).
 
     ``window_poses`` maps frame index -> c2w; poses of ``optimise_poses`` are refined in the
     bundle-adjustment stage. ``frustum``: per grid level a trainable-vertex mask (None: all).
     ``references``: more (depth, c2w) views for the moving-pixel test only (not fitted).
+    ``on_iteration`` is called with each iteration's loss (a progress bar).
     """
     start = time.perf_counter()
     device = scene.device
@@ -180,6 +183,8 @@ def map_window(
         if it == 0:
             loss_first = value
         loss_last = value
+        if on_iteration is not None:
+            on_iteration(value)
     if frustum is not None:  # before freezing: writing the rows back makes the whole table trainable
         grids.set_trainable({level: None for level in frustum})
     scene.requires_grad_(False)

@@ -347,10 +347,21 @@ class Scheduler:
                 grid = getattr(self.scene.grids, level)
                 seen = [frustum_mask(grid, self.camera, self.poses[k], f.depth, cfg.frustum_depth_margin) for k, f in zip(ids, frames)]
                 masks[level] = torch.stack(seen).any(dim=0)
-        result = map_window(
-            self.scene, self.camera, frames, {k: self.poses[k] for k in ids}, cfg, self.config.sampling, self.generator,
-            iters=cfg.final_iters, frustum=masks, perturb=cfg.perturb,
-        )
+        from nicepipe.progress import progress
+
+        bar = progress(total=cfg.final_iters, desc=f"final map refinement ({len(ids)} frames)", unit="it")
+
+        def advance(loss: float) -> None:
+            bar.update(1)
+            bar.set_postfix({"loss": f"{loss:.4f}"}, refresh=False)
+
+        try:
+            result = map_window(
+                self.scene, self.camera, frames, {k: self.poses[k] for k in ids}, cfg, self.config.sampling, self.generator,
+                iters=cfg.final_iters, frustum=masks, perturb=cfg.perturb, on_iteration=advance,
+            )
+        finally:
+            bar.close()
         rec.final_map_loss, rec.final_map_seconds = result.loss_last, result.seconds
 
     # ------------------------------------------------------------------ the loop
