@@ -132,9 +132,10 @@ def iter_views(
     It is kept only if the ground-truth render covers at least ``min_coverage`` of the pixels
     (see the module docstring), so every kept view sees seen geometry only. The acceptance
     render is handed out with the pose, so callers need not render the ground truth again.
-    Raises :class:`ViewSamplingError` after ``max_tries_per_view * n_views`` tries, or as soon as
-    1000 tries have accepted fewer than one in ``max_tries_per_view`` (the limit would be reached
-    all the same, minutes later for 1000 views).
+    Raises :class:`ViewSamplingError` after ``max_tries_per_view * n_views`` tries, or earlier,
+    from 1000 tries on, once even a generous bound on the acceptance rate, (k + 2 sqrt(k) + 2) / n
+    for k views accepted in n tries (about 95 % above the true rate), is below one in
+    ``max_tries_per_view``: the limit would be reached all the same, minutes later for 1000 views.
     """
     targets = np.asarray(targets, dtype=np.float64)
     if len(targets) == 0:
@@ -147,7 +148,8 @@ def iter_views(
     tries = 0
     limit = max_tries_per_view * n_views
     while accepted < n_views:
-        if tries >= limit or tries >= 1000 and accepted * max_tries_per_view < tries:
+        hopeless = tries >= 1000 and (accepted + 2.0 * np.sqrt(accepted) + 2.0) * max_tries_per_view < tries
+        if tries >= limit or hopeless:
             raise ViewSamplingError(
                 f"found only {accepted} of {n_views} views with ground-truth coverage >= {min_coverage:.0%} "
                 f"after {tries} tries: is the ground-truth mesh a closed room, or is min_coverage too high?"
