@@ -301,12 +301,7 @@ class Scheduler:
             self.keyframes, j, self.camera, frame.depth.cpu().numpy(), self.poses, cfg.window, cfg.overlap_pixels, self.generator
         )
         window = [self.frame(k) for k in window_ids]
-        masks = None
-        if cfg.frustum_selection:
-            masks = {
-                level: frustum_mask(getattr(self.scene.grids, level), self.camera, self.poses[j], frame.depth, cfg.frustum_depth_margin)
-                for level in ("middle", "fine", "color")
-            }
+        masks = self._frustum_masks([(j, frame)]) if cfg.frustum_selection else None
         references = []
         if cfg.reject_moving and cfg.moving_keyframes > 0:
             older = [k for k in self.keyframes.indices if k not in window_ids][-cfg.moving_keyframes :]
@@ -333,6 +328,17 @@ class Scheduler:
             rec.keyframe = True
         self._forget_frames()
 
+    def _frustum_masks(self, views: list[tuple[int, FrameTensors]]) -> dict[str, torch.Tensor]:
+        """Per grid level, the vertices inside the frustum of any of ``views`` (frame index, its
+        tensors) at its current pose: what a mapping call may train (``mapping.frustum_selection``)."""
+        margin = self.config.mapping.frustum_depth_margin
+        masks = {}
+        for level in ("middle", "fine", "color"):
+            grid = getattr(self.scene.grids, level)
+            seen = [frustum_mask(grid, self.camera, self.poses[k], f.depth, margin) for k, f in views]
+            masks[level] = torch.stack(seen).any(dim=0)
+        return masks
+
     def _refine_map(self, j: int, last: FrameTensors, rec: FrameRecord) -> None:
         """``mapping.final_iters`` over every keyframe and frame ``j`` (the last, if it has
         enough depth), poses fixed. Part of the last frame's step, so its checkpoint holds the
@@ -340,13 +346,7 @@ class Scheduler:
         cfg = self.config.mapping
         ids = sorted(set(self.keyframes.indices) | ({j} if last.valid_fraction >= self.config.tracking.min_valid_depth else set()))
         frames = [last if k == j else self.frame(k) for k in ids]
-        masks = None
-        if cfg.frustum_selection:  # what some of these frames saw, by the per-frame calls' rule
-            masks = {}
-            for level in ("middle", "fine", "color"):
-                grid = getattr(self.scene.grids, level)
-                seen = [frustum_mask(grid, self.camera, self.poses[k], f.depth, cfg.frustum_depth_margin) for k, f in zip(ids, frames)]
-                masks[level] = torch.stack(seen).any(dim=0)
+        masks = self._frustum_masks(list(zip(ids, frames))) if cfg.frustum_selection else None
         from nicepipe.progress import progress
 
         bar = progress(total=cfg.final_iters, desc=f"final map refinement ({len(ids)} frames)", unit="it")
