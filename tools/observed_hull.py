@@ -123,13 +123,6 @@ def depth_points(
     return np.concatenate(parts), frames
 
 
-def observed_hull(camera: Camera, poses: np.ndarray, depth_of: Callable[[int], np.ndarray], **sample: int) -> ObservedHull:
-    """The hull of every finite camera centre of ``poses`` (N, 4, 4) and of :func:`depth_points`
-    (``sample``: its ``stride``, ``points_per_frame`` and ``seed``)."""
-    points, frames = depth_points(camera, poses, depth_of, **sample)
-    return hull_of_run_points(poses, points, frames)
-
-
 def hull_of_run_points(poses: np.ndarray, points: np.ndarray, frames: int) -> ObservedHull:
     """The hull of the finite camera centres of ``poses`` (N, 4, 4) and the depth ``points`` (M, 3)."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
@@ -151,8 +144,8 @@ def run_depth_points(run: LoadedRun, remedy: str) -> tuple[np.ndarray, int]:
 
 
 def run_observed_hull(run: LoadedRun, sample: tuple[np.ndarray, int]) -> ObservedHull:
-    """:func:`observed_hull` of a run from its :func:`run_depth_points` ``sample``, which the mesh
-    level reads too."""
+    """:func:`hull_of_run_points` of a run from its :func:`run_depth_points` ``sample``, which the
+    mesh level reads too."""
     points, frames = sample
     try:
         return hull_of_run_points(run.poses, points, frames)

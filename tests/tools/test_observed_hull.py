@@ -8,7 +8,7 @@ import pytest
 
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.camera import Camera
-from nicepipe.tools.observed_hull import HULL_SCALE, hull_of_points, observed_hull
+from nicepipe.tools.observed_hull import HULL_SCALE, depth_points, hull_of_points, hull_of_run_points
 
 CUBE = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 1.0) for z in (0.0, 1.0)])
 
@@ -48,7 +48,7 @@ def test_a_camera_looking_at_a_wall_gives_the_pyramid_to_the_wall():
         calls.append(i)
         return wall
 
-    hull = observed_hull(camera, poses, depth, stride=1, points_per_frame=500)
+    hull = hull_of_run_points(poses, *depth_points(camera, poses, depth, stride=1, points_per_frame=500))
     assert calls == [0] and hull.n_frames == 1 and hull.n_points == 501  # 500 depth points + 1 camera centre
     assert hull.contains(np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 1.0], [0.0, 0.0, 1.99]])).all()
     assert not hull.contains(np.array([[0.0, 0.0, 2.1], [0.0, 0.0, -0.1], [1.5, 0.0, 1.0]])).any()
