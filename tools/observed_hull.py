@@ -11,6 +11,13 @@ surface, a median 45 cm behind the observed depth (README, "Status of the meshes
 
 The hull is built from the sensor depth back-projected at the run's estimated poses (the poses
 the map was made at), a fixed random subsample per frame, so it needs the run's sequence file.
+
+The hull's own boundary becomes a surface wherever the field inside it is free. In a closed room
+that stands in for walls no camera saw; in an open scene (TUM fr1/xyz's desk) the hull's facets
+run from the camera centres along the frustums' edges to the farthest depth, through space the
+cameras saw to be empty, and 29 % of the mesh lay on them (README, "Status of the meshes").
+:func:`looked_through` finds the points some camera looked at and found nothing at; the mesher
+drops the hull-made surface there.
 """
 
 from __future__ import annotations
@@ -22,7 +29,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from nicepipe.errors import NicepipeError
-from nicepipe.pipeline.camera import Camera, backproject
+from nicepipe.pipeline.camera import Camera, backproject, in_image, project
+from nicepipe.tools.culling import DEFAULT_TOLERANCE
 
 if TYPE_CHECKING:
     from nicepipe.pipeline.run_folder import LoadedRun
@@ -123,6 +131,45 @@ def depth_points(
     return np.concatenate(parts), frames
 
 
+def looked_through(
+    points: np.ndarray,
+    camera: Camera,
+    poses: np.ndarray,
+    depth_of: Callable[[int], np.ndarray],
+    *,
+    tolerance: float = DEFAULT_TOLERANCE,
+) -> np.ndarray:
+    """bool (M,): whether some pose of ``poses`` (N, 4, 4) looked at ``points`` (M, 3) and found
+    nothing there: a point projects onto the image and its pixel has either no depth
+    (``depth_of(i)``, metres, 0 = none) or a depth more than ``tolerance`` beyond the point. A
+    point behind (or on) what its pixel measured is hidden, not looked through. The nearest pixel
+    and the tolerance are the ``co-slam`` culling's (:mod:`nicepipe.tools.culling`). Poses that
+    are not finite are skipped.
+
+    Pixels without depth count as looked through because real sensors leave bands of them (TUM's
+    depth has none in its top 25 rows and right 30 columns after registration): the hull's facets
+    run along the edge of what the depth covered, and the image beyond that edge still sees them."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    through = np.zeros(len(points), dtype=bool)
+    for i, c2w in enumerate(poses):
+        todo = np.nonzero(~through)[0]
+        if len(todo) == 0:
+            break
+        if not np.isfinite(c2w).all():
+            continue
+        u, v, z = project(camera, points[todo], c2w)
+        hit = np.nonzero((z > 0) & in_image(camera, u, v))[0]
+        if len(hit) == 0:
+            continue
+        depth = np.asarray(depth_of(i), dtype=np.float64)
+        px = np.clip(np.rint(u[hit]).astype(np.int64), 0, camera.width - 1)
+        py = np.clip(np.rint(v[hit]).astype(np.int64), 0, camera.height - 1)
+        observed = depth[py, px]
+        through[todo[hit[(observed <= 0) | (z[hit] < observed - tolerance)]]] = True
+    return through
+
+
 def hull_of_run_points(poses: np.ndarray, points: np.ndarray, frames: int) -> ObservedHull:
     """The hull of the finite camera centres of ``poses`` (N, 4, 4) and the depth ``points`` (M, 3)."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
@@ -151,3 +198,15 @@ def run_observed_hull(run: LoadedRun, sample: tuple[np.ndarray, int]) -> Observe
         return hull_of_run_points(run.poses, points, frames)
     except NicepipeError as exc:
         raise NicepipeError(f"run {run.run_dir}: {exc}; mesh with --no-hull") from None
+
+
+def run_looked_through(run: LoadedRun) -> Callable[[np.ndarray], np.ndarray]:
+    """:func:`looked_through` over every frame of a run (its estimated poses, its sequence's
+    depth), as a function of the points; the sequence is opened when it is called."""
+    from nicepipe.datasets.store import Sequence
+
+    def free(points: np.ndarray) -> np.ndarray:
+        with Sequence(run.sequence_path) as seq:
+            return looked_through(points, seq.camera, run.poses, lambda i: seq.depth(int(run.frames[i])))
+
+    return free

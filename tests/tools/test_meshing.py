@@ -1,7 +1,7 @@
 """Marching cubes on a scene's occupancy (``tools/meshing.py``), on analytic fields: where the
 vertices lie, which way the faces point, how many grid planes the bound gets, the second
-surface behind a wall that the observed hull removes, and the level read from sensor depth
-(``tools/iso_level.py``)."""
+surface behind a wall that the observed hull removes, the surface the hull's own facets make
+where a camera looked through them, and the level read from sensor depth (``tools/iso_level.py``)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.scene import QueryResult, SceneModel
 from nicepipe.tools.iso_level import LEVEL_RANGE, MIN_POINTS, PAPER_LEVEL, parse_level, sensor_depth_level
 from nicepipe.tools.meshing import MeshSettings, extract_mesh, occupancy_volume
-from nicepipe.tools.observed_hull import hull_of_points
+from nicepipe.pipeline.camera import Camera, backproject
+from nicepipe.tools.observed_hull import hull_of_points, hull_of_run_points, looked_through
 
 CENTRE = torch.tensor([0.1, -0.2, 0.05])
 RADIUS = 0.5
@@ -53,7 +54,7 @@ def test_the_longest_side_gets_exactly_resolution_planes():
     """A 0.32 m-divisible float32 bound whose extent / spacing rounds to 30.999999: the plane at
     the upper bound used to be dropped."""
     bound = [[-2.0, -2.0, -2.0], [0.24000000953674316, -1.3600000143051147, -1.3600000143051147]]
-    volume, origin, spacing, _ = occupancy_volume(sphere_scene(bound), None, MeshSettings(resolution=32))
+    volume, origin, spacing, _, _ = occupancy_volume(sphere_scene(bound), None, MeshSettings(resolution=32))
     assert volume.shape[0] == 32
     assert origin[0] + spacing * (volume.shape[0] - 1) == pytest.approx(np.float32(bound[1][0]), abs=1e-6)
 
@@ -79,6 +80,43 @@ def test_the_hull_removes_the_second_surface_behind_a_wall():
     cleaned = np.asarray(extract_mesh(analytic_scene(bound, slab), None, settings, hull).vertices)
     assert np.abs(plain[:, 0] - 1.4).min() < 0.03  # without the hull: the back of the slab
     assert np.abs(cleaned[:, 0] - 1.4).min() > 0.3 and np.abs(cleaned[:, 0] - 1.0).min() < 0.03
+
+
+def test_the_hull_facets_a_camera_looked_through_make_no_surface_but_the_hidden_ones_stay():
+    """An open scene, as TUM's desk: a camera 1.6 m above a floor (solid below z = 0.2) looks
+    down, and its depth has a band of pixels without measurement at the border (as real sensors
+    leave; where the depth reaches the image's edge, the hull's facet runs along it and about
+    half its vertices fall just outside the image, so they stay). The hull of the camera centre and the measured floor is a pyramid whose sides, solid
+    outside and free inside, would be surface in the air; the camera looked through them. What
+    lies behind the measured floor is hidden, not looked through, so a hull facet there (the
+    stand-in for a wall no camera saw) would stay."""
+    bound = [[-1.2, -1.2, 0.0], [1.2, 1.2, 2.0]]
+    camera = Camera(64, 48, 40.0, 40.0, 31.5, 23.5)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.diag([1.0, -1.0, -1.0])  # the optical axis points down (-z)
+    c2w[:3, 3] = [0.0, 0.0, 1.8]
+    depth = np.full((camera.height, camera.width), 1.6)
+    depth[:5], depth[-5:], depth[:, :6], depth[:, -6:] = 0.0, 0.0, 0.0, 0.0  # a border without depth
+    poses = c2w[None]
+    hull = hull_of_run_points(poses, backproject(camera, depth, c2w), frames=1)
+    scene = analytic_scene(bound, lambda points: 0.2 - points[:, 2])
+    settings = MeshSettings(resolution=61, level=0.5)
+    through = lambda points: looked_through(points, camera, poses, lambda i: depth)  # noqa: E731
+
+    plain = np.asarray(extract_mesh(scene, None, settings, hull).vertices)
+    cleaned = np.asarray(extract_mesh(scene, None, settings, hull, through).vertices)
+    floor = lambda v: (np.abs(v[:, 2] - 0.2) < 0.02).sum()  # noqa: E731
+    assert (plain[:, 2] > 0.3).sum() > 1000  # the pyramid's sides
+    # gone but for a few vertices (2 % here: faces with one vertex that no pixel shows stay)
+    assert (cleaned[:, 2] > 0.3).sum() < 0.05 * (plain[:, 2] > 0.3).sum()
+    assert floor(cleaned) == floor(plain) > 1000
+
+    # a point hidden behind what its pixel measured is not looked through; one in front is, and
+    # one on a pixel without depth is
+    below = np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.19], [0.0, 0.0, 1.0]])
+    assert looked_through(below, camera, poses, lambda i: depth).tolist() == [False, False, True]
+    in_band = np.array([[0.0, 1.6 * (23.5 - 1.0) / 40.0, 0.2 + 1e-3]])  # on row 1 of the image, no depth
+    assert looked_through(in_band, camera, poses, lambda i: depth).tolist() == [True]
 
 
 def soft_wall(bound: list[list[float]], half_at: float, at_sensor: float) -> SceneModel:
