@@ -9,6 +9,11 @@ the same seen space:
   in some frame, it is inside the frustum *and* not behind the observed sensor depth at its
   pixel by more than ``tolerance``; surfaces hidden behind others are removed too.
 
+With a ``far`` limit (evaluation against a reference, which fused depth only to its own depth
+limit: ``tools/references.py``, ``reference_depth_max``) a vertex further than ``far`` along a
+camera's axis is not seen by it, and for ``co-slam`` a pixel whose depth is beyond ``far`` has no
+measurement: both meshes then cover the space the reference could have reconstructed.
+
 A face is removed when none of its vertices is seen (so the seen region's border faces stay).
 Projection is vectorised over vertex chunks with :func:`nicepipe.pipeline.camera.project`;
 vertices already seen are skipped in later frames, so large meshes and long trajectories stay
@@ -42,6 +47,7 @@ def visible_vertices(
     depth: Callable[[int], np.ndarray] | None = None,
     tolerance: float = DEFAULT_TOLERANCE,
     near: float = DEFAULT_NEAR,
+    far: float | None = None,
     chunk: int = 1_000_000,
     show_progress: bool = True,
 ) -> np.ndarray:
@@ -71,10 +77,14 @@ def visible_vertices(
             d_img = np.asarray(depth(i), dtype=np.float64)
             if d_img.shape != (camera.height, camera.width):
                 raise NicepipeError(f"depth of frame {i} is {d_img.shape[1]}x{d_img.shape[0]}, camera is {camera.width}x{camera.height}")
+            if far is not None:
+                d_img = np.where(d_img <= far, d_img, 0.0)
         for start in range(0, len(todo), chunk):
             idx = todo[start : start + chunk]
             u, v, z = project(camera, vertices[idx], pose)
             ok = (z > near) & in_image(camera, u, v)
+            if far is not None:
+                ok &= z <= far
             if d_img is not None:
                 hit = np.nonzero(ok)[0]
                 # Nearest pixel; in_image keeps rounding inside [0, W-1] x [0, H-1].
@@ -108,19 +118,20 @@ def cull_mesh(
     depth: Callable[[int], np.ndarray] | None = None,
     tolerance: float = DEFAULT_TOLERANCE,
     near: float = DEFAULT_NEAR,
+    far: float | None = None,
     show_progress: bool = True,
 ) -> trimesh.Trimesh:
     """``mesh`` without what no camera of the trajectory saw, under ``protocol`` (module docstring)."""
     seen = visible_vertices(
-        mesh.vertices, camera, c2w, protocol=protocol, depth=depth, tolerance=tolerance, near=near,
+        mesh.vertices, camera, c2w, protocol=protocol, depth=depth, tolerance=tolerance, near=near, far=far,
         show_progress=show_progress,
     )
     return cull_faces(mesh, seen)
 
 
-def culling_settings(protocol: str, tolerance: float = DEFAULT_TOLERANCE, near: float = DEFAULT_NEAR) -> dict:
+def culling_settings(protocol: str, tolerance: float = DEFAULT_TOLERANCE, near: float = DEFAULT_NEAR, far: float | None = None) -> dict:
     """The settings of a culling, as recorded beside the metrics."""
-    out: dict = {"protocol": protocol, "near_m": near, "face_rule": "removed when no vertex is seen"}
+    out: dict = {"protocol": protocol, "near_m": near, "far_m": far, "face_rule": "removed when no vertex is seen"}
     if protocol == "co-slam":
         out["depth_tolerance_m"] = tolerance
     return out
@@ -186,10 +197,12 @@ class TrajectoryCameras:
         frames = self.frame_of_pose[self.frame_of_pose >= 0]
         return lambda i: self.sequence.depth(int(frames[i]))
 
-    def cull(self, mesh: trimesh.Trimesh, protocol: str, *, tolerance: float = DEFAULT_TOLERANCE, show_progress: bool = True) -> trimesh.Trimesh:
+    def cull(
+        self, mesh: trimesh.Trimesh, protocol: str, *, tolerance: float = DEFAULT_TOLERANCE, far: float | None = None, show_progress: bool = True,
+    ) -> trimesh.Trimesh:
         return cull_mesh(
             mesh, self.camera, self.poses_for(protocol), protocol=protocol, depth=self.depth_for(protocol),
-            tolerance=tolerance, show_progress=show_progress,
+            tolerance=tolerance, far=far, show_progress=show_progress,
         )
 
     def close(self) -> None:

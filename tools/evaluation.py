@@ -280,12 +280,17 @@ class EvaluationSettings:
     # where there is one; tools/culling.py, culling_cameras) or "estimate" (the trajectory's; what
     # a reference in another world frame needs)
     culling_cameras: str = "ground-truth"
+    # metres along a camera's axis beyond which it sees nothing, for both meshes (None: no limit;
+    # evaluation against a reference sets the depth limit the reference fused to)
+    culling_far: float | None = None
 
     def __post_init__(self) -> None:
         for name, option in (("max_dt", "--max-dt"), ("threshold", "--threshold"), ("culling_max_edge", "culling_max_edge")):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise NicepipeError(f"{option} {value}: must be a positive number (seconds or metres)")
+        if self.culling_far is not None and not (math.isfinite(self.culling_far) and self.culling_far > 0):
+            raise NicepipeError(f"culling far limit {self.culling_far}: must be a positive number of metres")
         if self.culling_cameras not in ("ground-truth", "estimate"):
             raise NicepipeError(f"culling cameras: expected ground-truth or estimate, got {self.culling_cameras!r}")
 
@@ -408,12 +413,12 @@ def evaluate_files(inputs: EvaluationInputs, settings: EvaluationSettings = Eval
             cams, cameras = culling_cameras(Path(inputs.trajectory), Path(inputs.sequence), cull_truth, max_dt=settings.max_dt)
             culled_with_truth = cameras["cameras"] != "estimate"
             with cams:
-                rec = cams.cull(rec, protocol, show_progress=show_progress)
-                gt = cams.cull(gt, protocol, show_progress=show_progress)
+                rec = cams.cull(rec, protocol, far=settings.culling_far, show_progress=show_progress)
+                gt = cams.cull(gt, protocol, far=settings.culling_far, show_progress=show_progress)
             for name, m in (("reconstructed", rec), ("ground-truth", gt)):
                 if len(m.faces) == 0:
                     raise NicepipeError(f"culling removed the whole {name} mesh: no camera of {cameras['camera_poses']} sees it")
-            all_settings["culling"] = culling_settings(protocol) | {"max_edge_m": settings.culling_max_edge} | cameras | {
+            all_settings["culling"] = culling_settings(protocol, far=settings.culling_far) | {"max_edge_m": settings.culling_max_edge} | cameras | {
                 "subdivided": [side for side, d in dense.items() if d is not None]}
         else:
             all_settings["culling"] = {"protocol": None}

@@ -40,6 +40,19 @@ REFERENCE_METHODS = ("redwood", "colmap")
 """The reference methods (``nicepipe reference redwood|colmap``), each its folder's name."""
 
 
+def reference_depth_max(folder: Path) -> float | None:
+    """The depth limit (m) a reference fused its mesh to, from its ``summary.json`` (Redwood: the
+    fragments' ``depth_max``; COLMAP: its TSDF's ``depth_max``); None when the summary does not
+    say. Its mesh holds nothing further from its cameras, so evaluation culls both meshes there."""
+    try:
+        summary = json.loads((Path(folder) / "summary.json").read_text())
+        settings = summary.get("settings", {})
+        value = settings["fragments"]["depth_max"] if summary.get("method") == "redwood" else settings["depth_max"]
+        return float(value)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
 def _jsonable(value: Any) -> Any:
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}

@@ -42,7 +42,7 @@ import numpy as np
 from nicepipe.atomic import write_text_atomic
 from nicepipe.errors import NicepipeError
 from nicepipe.tools.culling import CULLING_MAX_EDGE
-from nicepipe.tools.references import REFERENCE_METHODS
+from nicepipe.tools.references import REFERENCE_METHODS, reference_depth_max
 from nicepipe.tools.evaluation import (
     DEFAULT_MAX_DT,
     EvaluationInputs,
@@ -390,7 +390,7 @@ def evaluate_run(
             notes["reconstruction"] = mesh_note
         inputs = EvaluationInputs(run.trajectory, gt_trajectory_path, mesh, gt_mesh_path, run.sequence, protocol)
         if reference is not None:  # its poses live in its own world frame; the meshes in the run's
-            settings = dataclasses.replace(settings, culling_cameras="estimate")
+            settings = dataclasses.replace(settings, culling_cameras="estimate", culling_far=reference_depth_max(folder))
         outcome = evaluate_files(inputs, settings, show_progress=show_progress)
     result = outcome.result
     for group, reason in notes.items():

@@ -150,7 +150,7 @@ def test_evaluate_meshes_with_culling(nicepipe, scene):
     c = last_json(culled.stdout)
     # the trajectory doubles as the estimate against the sequence's own poses: exact
     assert c["ate_rmse_cm"] == pytest.approx(0.0, abs=1e-4)
-    assert c["settings"]["culling"] == {"protocol": "co-slam", "near_m": 0.0, "face_rule": "removed when no vertex is seen",
+    assert c["settings"]["culling"] == {"protocol": "co-slam", "near_m": 0.0, "far_m": None, "face_rule": "removed when no vertex is seen",
                                         "depth_tolerance_m": 0.03, "max_edge_m": 0.1,
                                         "cameras": "ground truth at the trajectory's timestamps",
                                         "camera_poses": f"{scene / 'seq.h5'} (poses)", "subdivided": ["ground truth", "reconstruction"]}

@@ -111,6 +111,23 @@ def test_co_slam_ignores_pixels_without_depth_and_needs_depth():
         visible_vertices(wall.vertices, CAMERA, poses, protocol="imap")
 
 
+def test_a_far_limit_hides_what_lies_beyond_it_and_the_depth_measured_there():
+    """The wall is 3 m away and the panel 1.5 m: with a 2 m limit (a reference that fused depth
+    to 2 m) the wall is seen by neither protocol, and the panel, in front of depth the limit
+    discards, is not seen by co-slam but still by the frustum test."""
+    wall, panel = occluder_scene()
+    poses = np.eye(4)[None]
+    wall_only = MeshRaycaster(wall).depth(CAMERA, poses[0])
+    for protocol in ("nice-slam", "co-slam"):
+        kw = {"protocol": protocol, "depth": lambda i: wall_only, "show_progress": False}
+        assert visible_vertices(wall.vertices, CAMERA, poses, **kw).any()
+        assert not visible_vertices(wall.vertices, CAMERA, poses, far=2.0, **kw).any()
+    kw = {"depth": lambda i: wall_only, "far": 2.0, "show_progress": False}
+    assert not visible_vertices(panel.vertices, CAMERA, poses, protocol="co-slam", **kw).any()
+    assert visible_vertices(panel.vertices, CAMERA, poses, protocol="nice-slam", **kw).all()
+    assert visible_vertices(panel.vertices, CAMERA, poses, protocol="co-slam", depth=lambda i: wall_only, show_progress=False).all()
+
+
 def test_chunking_does_not_change_the_answer():
     wall, _ = occluder_scene()
     poses = np.stack([translation(0.0), translation(1.0, 0.5)])

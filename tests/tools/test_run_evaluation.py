@@ -19,7 +19,7 @@ from nicepipe.datasets.trajectory_files import read_tum_trajectory, write_tum_tr
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline import poses
 from nicepipe.tools.evaluation import EvaluationSettings
-from nicepipe.tools.references import reference_of_file
+from nicepipe.tools.references import reference_depth_max, reference_of_file
 from nicepipe.tools.run_evaluation import (
     cull_run,
     eval_dir_name,
@@ -176,6 +176,28 @@ def test_reference_in_another_frame_is_moved_into_the_run_frame(own_ws):
     report = (ev.out_dir / "report.md").read_text()
     assert "redwood reference (not ground truth)" in report and "There is no ground truth here" in report
     assert r["warnings"] == [] and "## Warnings" not in report
+
+
+def test_a_reference_culls_both_meshes_at_the_depth_it_fused_to(own_ws):
+    run = make_exact(own_ws / "runs" / "base", own_ws)
+    folder = write_reference(own_ws, "redwood", np.eye(4))
+    no_limit = evaluate_run(run, FAST, workspace=own_ws, reference="redwood").result
+    assert no_limit["settings"]["culling"]["far_m"] is None  # this summary does not say
+    summary = json.loads((folder / "summary.json").read_text())
+    (folder / "summary.json").write_text(json.dumps(summary | {"settings": {"fragments": {"depth_max": 1.5}}}))
+    near = evaluate_run(run, FAST, workspace=own_ws, reference="redwood").result
+    assert near["settings"]["culling"]["far_m"] == 1.5
+    assert near["accuracy_cm"] < 3.0 and near["completion_ratio_pct"] > 95.0  # still the same surface on both sides
+
+
+def test_reference_depth_max_reads_each_method_s_summary(tmp_path):
+    assert reference_depth_max(tmp_path) is None  # no summary
+    (tmp_path / "summary.json").write_text(json.dumps({"method": "redwood", "settings": {"fragments": {"depth_max": 3.0}}}))
+    assert reference_depth_max(tmp_path) == 3.0
+    (tmp_path / "summary.json").write_text(json.dumps({"method": "colmap", "settings": {"depth_max": 2.5}}))
+    assert reference_depth_max(tmp_path) == 2.5
+    (tmp_path / "summary.json").write_text(json.dumps({"method": "colmap", "settings": {"fragments": {"depth_max": 2.5}}}))
+    assert reference_depth_max(tmp_path) is None
 
 
 def test_a_reference_given_as_the_ground_truth_is_warned_about(own_ws):
