@@ -48,6 +48,12 @@ class MeshSettings:
     chunk: int = 65536
 
 
+def _numeric_level(settings: MeshSettings) -> float:
+    if isinstance(settings.level, str):
+        raise NicepipeError(f"mesh level {settings.level!r} needs a run's sensor depth (mesh_run); give a number instead")
+    return float(settings.level)
+
+
 def _coarse_cells_observed(scene: SceneModel, observed: ObservedSpace) -> tuple[torch.Tensor, torch.Tensor, float]:
     """bool per coarse cell: holds at least one observed mid vertex; with the coarse origin and voxel."""
     coarse = scene.grids.coarse
@@ -83,7 +89,7 @@ def occupancy_volume(
     occ = np.zeros(int(counts.prod()), dtype=np.float32)
     predicted = np.zeros(int(counts.prod()), dtype=bool)
     hull_made = np.zeros(int(counts.prod()), dtype=bool)
-    level = float(settings.level) if hull is not None else 0.0
+    level = _numeric_level(settings) if hull is not None else 0.0  # what the hull-made mask compares with
     coarse_flags = _coarse_cells_observed(scene, observed) if (observed is not None and settings.predict) else None
     device = scene.device
     yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), -1).reshape(-1, 2)
@@ -173,9 +179,7 @@ def extract_mesh(
     whose vertices only the hull made and a camera looked through are removed."""
     from skimage import measure
 
-    if isinstance(settings.level, str):
-        raise NicepipeError(f"mesh level {settings.level!r} needs a run's sensor depth (mesh_run); give a number instead")
-    level = float(settings.level)
+    level = _numeric_level(settings)
     o3d = open3d()
     volume, origin, spacing, predicted, hull_made = occupancy_volume(scene, observed, settings, hull)
     if volume.max() < level or volume.min() > level:
