@@ -87,13 +87,18 @@ def visible_vertices(
                 ok &= z <= far
             if d_img is not None:
                 hit = np.nonzero(ok)[0]
-                # Nearest pixel; in_image keeps rounding inside [0, W-1] x [0, H-1].
-                px = np.clip(np.rint(u[hit]).astype(np.int64), 0, camera.width - 1)
-                py = np.clip(np.rint(v[hit]).astype(np.int64), 0, camera.height - 1)
-                observed = d_img[py, px]
+                observed = depth_at_pixels(camera, d_img, u[hit], v[hit])
                 ok[hit] = (observed > 0) & (z[hit] <= observed + tolerance)
             seen[idx[ok]] = True
     return seen
+
+
+def depth_at_pixels(camera: Camera, depth: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The depth (H, W) at the nearest pixel of each float position ``u``, ``v`` on the image
+    (:func:`~nicepipe.pipeline.camera.in_image` keeps the rounding inside [0, W-1] x [0, H-1])."""
+    px = np.clip(np.rint(u).astype(np.int64), 0, camera.width - 1)
+    py = np.clip(np.rint(v).astype(np.int64), 0, camera.height - 1)
+    return depth[py, px]
 
 
 def cull_faces(mesh: trimesh.Trimesh, seen_vertices: np.ndarray) -> trimesh.Trimesh:

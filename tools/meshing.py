@@ -131,10 +131,10 @@ def occupancy_volume(
     return occ.reshape(counts), bound[0], spacing, predicted.reshape(counts), hull_made.reshape(counts)
 
 
-def _grid_edge_ends(verts: np.ndarray, spacing: float, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _grid_edge_ends(verts: np.ndarray, spacing: float, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """The two grid points (M, 3) int of the grid edge each marching-cubes vertex (M, 3), relative
-    to the grid origin, lies on, and the edge's axis (M,): the vertices are interpolated along one
-    axis between neighbouring points, so two of their grid coordinates are whole numbers."""
+    to the grid origin, lies on: the vertices are interpolated along one axis between
+    neighbouring points, so two of their grid coordinates are whole numbers."""
     g = verts / spacing
     axis = np.abs(g - np.rint(g)).argmax(axis=1)
     lo = np.rint(g).astype(np.int64)
@@ -143,7 +143,7 @@ def _grid_edge_ends(verts: np.ndarray, spacing: float, shape: tuple[int, ...]) -
     lo[rows, axis] = np.floor(g[rows, axis]).astype(np.int64)
     hi[rows, axis] = lo[rows, axis] + 1
     top = np.array(shape) - 1
-    return np.clip(lo, 0, top), np.clip(hi, 0, top), axis
+    return np.clip(lo, 0, top), np.clip(hi, 0, top)
 
 
 def _hull_surface_looked_through(
@@ -157,7 +157,7 @@ def _hull_surface_looked_through(
     lie just outside that camera's image, but in a closed room it also took the hull's surface a
     few centimetres behind measured walls (`demo --fast`: 9 % of the vertices, depth L1 9.1 ->
     10.7 cm), so it is not done."""
-    lo, hi, _ = _grid_edge_ends(verts, spacing, hull_made.shape)
+    lo, hi = _grid_edge_ends(verts, spacing, hull_made.shape)
     made = np.nonzero(hull_made[tuple(lo.T)] | hull_made[tuple(hi.T)])[0]
     out = np.zeros(len(verts), dtype=bool)
     out[made[looked_through(verts[made])]] = True

@@ -30,7 +30,7 @@ import numpy as np
 
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.camera import Camera, backproject, in_image, project
-from nicepipe.tools.culling import DEFAULT_TOLERANCE
+from nicepipe.tools.culling import DEFAULT_TOLERANCE, depth_at_pixels
 
 if TYPE_CHECKING:
     from nicepipe.pipeline.run_folder import LoadedRun
@@ -162,10 +162,7 @@ def looked_through(
         hit = np.nonzero((z > 0) & in_image(camera, u, v))[0]
         if len(hit) == 0:
             continue
-        depth = np.asarray(depth_of(i), dtype=np.float64)
-        px = np.clip(np.rint(u[hit]).astype(np.int64), 0, camera.width - 1)
-        py = np.clip(np.rint(v[hit]).astype(np.int64), 0, camera.height - 1)
-        observed = depth[py, px]
+        observed = depth_at_pixels(camera, np.asarray(depth_of(i), dtype=np.float64), u[hit], v[hit])
         through[todo[hit[(observed <= 0) | (z[hit] < observed - tolerance)]]] = True
     return through
 
