@@ -6,8 +6,9 @@
 * tracking batch: 200 rays x 48 samples, scene frozen, loss L_g_var (coarse + fine) + 0.5 L_p,
   gradient to the pose (translation + quaternion) only.
 
-The scene is the Replica room0 bound of the reference configs, with random frozen decoders (the
-cost does not depend on the weights). Each timing is the median of ``--repeats`` runs after two
+The scene is the Replica room0 bound of the reference configs, with the shipped decoders, frozen
+(what SLAM runs: the cost depends on them, since the pretrained fine decoder reads the fine
+feature alone and the scene model skips its dead inputs, ``decoders.LiveInputs``). Each timing is the median of ``--repeats`` runs after two
 warm-up runs; the machine load (``os.getloadavg``) is printed beside it, since other processes
 share the cores. The last line is a JSON object with ``mapping_ms``, ``tracking_ms`` (median
 wall time), ``*_min_ms``, ``*_cpu_ms`` (median process CPU time, all threads) and ``peak_mb`` (peak resident memory of the process; on CUDA the peak allocated device memory).
@@ -32,6 +33,7 @@ import torch  # noqa: E402
 
 from nicepipe.pipeline.camera import Camera, rays_from_pixels
 from nicepipe.pipeline.losses import color_l1, depth_l1, depth_var_weighted
+from nicepipe.pipeline.decoders import load_pretrained
 from nicepipe.pipeline.render import render_rays
 from nicepipe.pipeline.scene import SceneConfig, SceneModel
 from nicepipe.runtime import flush_denormals, wait_policy
@@ -65,7 +67,7 @@ def _pixels(n: int, g: torch.Generator, device: torch.device):
 
 def build(device: torch.device):
     g = torch.Generator().manual_seed(0)
-    scene = SceneModel(ROOM0_BOUND, SceneConfig(), generator=g).to(device)
+    scene = SceneModel(ROOM0_BOUND, SceneConfig(), decoders=load_pretrained(), generator=g).to(device)
     q0 = torch.tensor([0.1, -0.2, 0.05, 0.97], device=device)
     t0 = torch.tensor([2.0, 1.0, 0.0], device=device)
 

@@ -149,7 +149,7 @@ class _Field:
         mid = feat("middle")
         logit = self.decoders["middle"](None, mid, emb("middle"))
         if stage == "fine":
-            logit = logit + self.decoders["fine"](None, torch.cat([mid, feat("fine")], dim=1), emb("fine"))
+            logit = logit + self.decoders["fine"](None, (mid, feat("fine")), emb("fine"))
         return logit
 
 

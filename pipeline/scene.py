@@ -26,6 +26,7 @@ from nicepipe.pipeline.decoders import (
     DecoderArchitecture,
     OccupancyDecoder,
     occupancy_from_logit,
+    reads_points,
 )
 from nicepipe.pipeline.grids import SceneGrids, check_bound
 
@@ -204,7 +205,7 @@ class SceneModel(nn.Module):
         logit = self.middle_decoder(points, feats["middle"], embedded[0])
         if "fine" in feats:
             mid = feats["middle"].detach() if self.config.detach_middle_in_fine else feats["middle"]
-            logit = logit + self.fine_decoder(points, torch.cat([mid, feats["fine"]], dim=1), embedded[1])
+            logit = logit + self.fine_decoder(points, (mid, feats["fine"]), embedded[1])
         rgb = self.color_decoder(points, feats["color"], embedded[2]) if "color" in feats else None
         return QueryResult(logit, occupancy_from_logit(logit), rgb, coarse_logit, coarse_occ)
 
@@ -212,11 +213,13 @@ class SceneModel(nn.Module):
     def _embed(points: Tensor, decoders: list[nn.Module]) -> list[Tensor]:
         """The Fourier embeddings of several decoders: one (M, 3) x (3, k*93) product and one sin
         per group of equal ``requires_grad`` (so the frozen decoders' embeddings never need a
-        backward pass unless the points carry a gradient, as in tracking)."""
+        backward pass unless the points carry a gradient, as in tracking). A decoder that does not
+        read the point (the pretrained fine decoder: ``decoders.reads_points``) gets None."""
         mats = [d.embedding.B for d in decoders]
+        used = [reads_points(d) for d in decoders]
         out: list[Tensor | None] = [None] * len(mats)
         for trainable in (False, True):
-            idx = [i for i, b in enumerate(mats) if b.requires_grad == trainable]
+            idx = [i for i, b in enumerate(mats) if used[i] and b.requires_grad == trainable]
             if not idx:
                 continue
             fused = torch.sin(points @ torch.cat([mats[i] for i in idx], dim=1))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 
@@ -21,6 +22,7 @@ from nicepipe.pipeline.decoders import (
     load_pretrained,
     occupancy_from_logit,
     read_decoder_metadata,
+    reads_points,
     save_decoder,
 )
 
@@ -126,6 +128,53 @@ def test_gradient_reaches_features_and_points():
     feats = torch.randn(20, 32, requires_grad=True)
     dec(pts, feats).sum().backward()
     assert pts.grad.abs().sum() > 0 and feats.grad.abs().sum() > 0
+
+
+def test_frozen_fine_decoder_skips_its_dead_inputs_with_the_same_bits():
+    """The shipped fine decoder reads the fine feature alone (exact-residual projection); frozen,
+    it skips the embedding and the mid columns, and gives the full network's output and feature
+    gradients bit for bit, whole input or (mid, fine) pair."""
+    fine = load_pretrained()["fine"]
+    live = fine.net.live_inputs()
+    assert live is not None and not live.embedding and live.feature_columns == slice(32, 64)
+    assert not reads_points(fine) and reads_points(load_pretrained()["middle"]) and not reads_points(load_pretrained()["coarse"])
+    full = copy.deepcopy(fine).requires_grad_(True)  # a weight takes a gradient: the network runs as it is
+    assert full.net.live_inputs() is None
+    g = _gen(3)
+    pts = torch.rand(500, 3, generator=g) * 4 - 2
+    mid, phi = torch.randn(500, 32, generator=g) * 0.2, torch.randn(500, 32, generator=g) * 0.2
+
+    def run(dec, pair):
+        m, f = mid.clone().requires_grad_(True), phi.clone().requires_grad_(True)
+        out = dec(pts, (m, f) if pair else torch.cat([m, f], dim=1))
+        (out.square().sum() + out.sum()).backward()
+        return out.detach(), f.grad, m.grad
+
+    reference = run(full, pair=False)
+    assert reference[2].abs().max() == 0  # the mid columns are dead in the full network too
+    assert reference[1].abs().max() > 0
+    for pair in (False, True):
+        out, grad_fine, grad_mid = run(fine, pair)
+        assert torch.equal(out, reference[0]) and torch.equal(grad_fine, reference[1])
+        assert grad_mid is None or grad_mid.abs().max() == 0
+    assert torch.allclose(fine(pts, (mid, phi)), _plain_forward(fine.net, pts, torch.cat([mid, phi], 1)).squeeze(-1), atol=1e-5)
+
+
+def test_live_inputs_follow_the_weights():
+    """Random decoders read everything; an in-place change of a frozen decoder's weights is seen
+    (the cache follows the tensors' versions); a decoder being trained always runs in full."""
+    middle = OccupancyDecoder("middle", generator=_gen(4)).requires_grad_(False)
+    assert middle.net.live_inputs() is None and reads_points(middle)
+    fine = copy.deepcopy(load_pretrained()["fine"])
+    assert not fine.net.live_inputs().embedding
+    with torch.no_grad():
+        fine.net.layers[0].weight[0, 0] = 0.5  # the point now reaches the output
+    assert fine.net.live_inputs().embedding and reads_points(fine)
+    with torch.no_grad():
+        fine.net.feature_layers[2].weight[0, 0] = 0.5  # and so does the mid feature
+    assert fine.net.live_inputs() is None
+    pts, feats = torch.rand(50, 3, generator=_gen(5)), torch.randn(50, 64, generator=_gen(6))
+    assert torch.allclose(fine(pts, feats), _plain_forward(fine.net, pts, feats).squeeze(-1), atol=1e-5)
 
 
 def test_save_load_round_trip(tmp_path):
