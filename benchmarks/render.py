@@ -11,7 +11,8 @@ The scene is the Replica room0 bound of the reference configs, with the shipped 
 feature alone and the scene model skips its dead inputs, ``decoders.LiveInputs``). Each timing is the median of ``--repeats`` runs after two
 warm-up runs; the machine load (``os.getloadavg``) is printed beside it, since other processes
 share the cores. The last line is a JSON object with ``mapping_ms``, ``tracking_ms`` (median
-wall time), ``*_min_ms``, ``*_cpu_ms`` (median process CPU time, all threads) and ``peak_mb`` (peak resident memory of the process; on CUDA the peak allocated device memory).
+wall time), ``*_min_ms``, ``*_cpu_ms`` (median process CPU time, all threads), ``peak_mb`` (peak resident memory of the process; on CUDA the peak allocated device memory) and
+``copy_gbps`` (the machine's copy bandwidth at the end, :func:`copy_bandwidth_gbps`).
 
 Usage: ``python benchmarks/render.py [--repeats N] [--threads T] [--device cuda] [--profile]``
 """
@@ -122,6 +123,21 @@ def timed(step, repeats: int, device: torch.device) -> tuple[list[float], list[f
     return wall, cpu
 
 
+def copy_bandwidth_gbps(device: torch.device, mib: int = 64, repeats: int = 9) -> float:
+    """Median bytes moved (read + write) per second by cloning a ``mib`` MiB tensor: the render
+    batches are memory-bound, and on a shared virtual machine this figure moved by 2x within an
+    hour (session 36), with the timings above it, so it is printed beside them."""
+    x = torch.empty(mib * 2**18, device=device).uniform_()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        x.clone()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - t)
+    return round(2 * x.numel() * 4 / statistics.median(times) / 1e9, 1)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
@@ -164,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         threads=torch.get_num_threads(),
         load=round(os.getloadavg()[0], 2),
         omp_wait=wait_policy(),
+        copy_gbps=copy_bandwidth_gbps(device),
     )
     print(json.dumps(results))
     return 0
