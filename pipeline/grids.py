@@ -93,8 +93,13 @@ class Corners:
         """(sample point index (N*8,), per-vertex offsets (V,), weights (N*8,)), grouped by vertex."""
         if self._transposed is None:
             flat = self.rows.reshape(-1)
-            # int32 keys sort about twice as fast as int64 (every row index fits)
-            keys = flat.to(torch.int32) if self.num_vertices < 2**31 else flat
+            # narrow keys sort faster (measured here: int32 about twice as fast as int64, int16 1.5x
+            # faster again: 4.4 against 6.9 ms for 384k keys); a stable sort gives one permutation whatever the width
+            keys = flat
+            for dtype in (torch.int16, torch.int32):
+                if self.num_vertices <= torch.iinfo(dtype).max:
+                    keys = flat.to(dtype)
+                    break
             order = torch.argsort(keys, stable=True)
             counts = torch.bincount(flat, minlength=self.num_vertices)
             offsets = torch.cumsum(counts, 0) - counts
@@ -110,7 +115,7 @@ class _WeightedRowSum(torch.autograd.Function):
     The table gradient is the transposed interpolation, grad_table[v] = Σ w[n, k] grad[n] over
     the samples (n, k) at vertex v: an ``embedding_bag`` of the output gradient over the
     :meth:`Corners.transposed` bags. Measured here (48k points, 192k vertices, one core): 8 ms
-    plus a 15 ms sort (int32 keys) shared by the fine and colour grids, against 73 ms per grid for
+    plus a 15 ms sort (int32 keys; int16 for grids under 32768 vertices) shared by the fine and colour grids, against 73 ms per grid for
     ``index_add_`` and ~180 ms for ``embedding_bag``'s own backward. Deterministic (a stable sort,
     sums in a fixed order). The weight gradient (tracking: gradients to the points) is the dot
     product of each corner feature with the output gradient. Not twice differentiable.

@@ -101,6 +101,20 @@ def test_backward_is_deterministic():
     assert torch.equal(grads[0], grads[1])
 
 
+@pytest.mark.parametrize("voxel", [0.1, 0.02])  # 3 000 vertices (int16 sort keys) and 330 000 (int32)
+def test_transposed_corners_are_the_stable_order_by_vertex(voxel):
+    """The backward's bags (vertex -> samples) are a stable sort of the corner rows, whatever
+    key width sorts them, so the sums keep one order (bit-reproducible table gradients)."""
+    g = torch.Generator().manual_seed(8)
+    grid = FeatureGrid(BOUND, voxel, channels=4)
+    corners = grid.corners(torch.rand(5000, 3, generator=g) * 2 - 1)
+    point, offsets, w = corners.transposed()
+    order = torch.argsort(corners.rows.reshape(-1), stable=True)  # int64 keys
+    assert torch.equal(point, order // 8) and torch.equal(w, corners.weights.reshape(-1)[order])
+    counts = torch.bincount(corners.rows.reshape(-1), minlength=grid.num_vertices)
+    assert torch.equal(offsets, torch.cumsum(counts, 0) - counts)
+
+
 def test_masked_vertices_stay_bit_identical_under_adam():
     g = torch.Generator().manual_seed(7)
     grid = FeatureGrid(BOUND, 0.2, channels=8, generator=g)
