@@ -151,7 +151,8 @@ class TSDFVolume:
         mesh = self.grid.extract_triangle_mesh(self._weight_threshold()).to_legacy()
         if len(mesh.triangles) == 0:
             raise NicepipeError(f"{stage}: the fused TSDF volume ({self.frames} frames, voxel {self.settings.voxel_size:.4g} m) holds no surface")
-        mesh.compute_vertex_normals()
+        mesh = canonical_mesh(mesh)
+        mesh.compute_vertex_normals()  # after the sort: the face normals are summed in triangle order
         return mesh
 
     def point_cloud(self, stage: str = "TSDF fusion"):
@@ -161,9 +162,56 @@ class TSDFVolume:
         pcd = self.grid.extract_point_cloud(self._weight_threshold()).to_legacy()
         if len(pcd.points) == 0:
             raise NicepipeError(f"{stage}: the fused TSDF volume ({self.frames} frames, voxel {self.settings.voxel_size:.4g} m) holds no surface")
+        pcd = _sorted_point_cloud(pcd)
         if not pcd.has_normals():
             pcd.estimate_normals(self.o3d.geometry.KDTreeSearchParamHybrid(radius=self.settings.voxel_size * 4, max_nn=30))
         return pcd
+
+
+def _lexicographic_order(points: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    """Indices that sort ``points`` (N, 3) by x, then y, then z (then colour, for equal positions)."""
+    keys = [colors[:, j] for j in range(colors.shape[1] - 1, -1, -1)] if len(colors) == len(points) else []
+    return np.lexsort(keys + [points[:, 2], points[:, 1], points[:, 0]])
+
+
+def _sorted_point_cloud(pcd):  # noqa: ANN001, ANN202 - open3d.geometry.PointCloud in and out
+    """``pcd`` with its points sorted by position, for the reason :func:`canonical_mesh` gives
+    (``select_by_index`` keeps the cloud's own order whatever order the indices come in)."""
+    o3d = open3d()
+    points, colors, normals = np.asarray(pcd.points), np.asarray(pcd.colors), np.asarray(pcd.normals)
+    order = _lexicographic_order(points, colors)
+    out = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[order]))
+    if len(colors) == len(points):
+        out.colors = o3d.utility.Vector3dVector(colors[order])
+    if len(normals) == len(points):
+        out.normals = o3d.utility.Vector3dVector(normals[order])
+    return out
+
+
+def canonical_mesh(mesh):  # noqa: ANN001, ANN201 - open3d.geometry.TriangleMesh in and out
+    """``mesh`` with its vertices sorted by position and its triangles sorted by vertex index
+    (each one rotated to start at its smallest index, so the winding is kept).
+
+    Open3D's extraction from a voxel block grid runs on several threads and hands out vertices
+    and triangles in an order that changes from run to run (session 36: three runs of one TSDF
+    baseline, one geometry, three files). The evaluation's seeded surface samples pick triangles
+    by index, so its figures moved with the order (accuracy 1.286 against 1.283 cm); sorted, the
+    same volume always gives the same file and the same figures.
+    """
+    o3d = open3d()
+    vertices = np.asarray(mesh.vertices)
+    colors = np.asarray(mesh.vertex_colors)
+    order = _lexicographic_order(vertices, colors)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    triangles = rank[np.asarray(mesh.triangles)]
+    start = np.argmin(triangles, axis=1)[:, None]
+    triangles = np.take_along_axis(triangles, (start + np.arange(3)) % 3, axis=1)
+    triangles = triangles[np.lexsort((triangles[:, 2], triangles[:, 1], triangles[:, 0]))]
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices[order]), o3d.utility.Vector3iVector(triangles.astype(np.int32)))
+    if len(colors) == len(vertices):
+        out.vertex_colors = o3d.utility.Vector3dVector(colors[order])
+    return out
 
 
 def fuse_frames(

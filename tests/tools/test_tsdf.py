@@ -13,7 +13,7 @@ from nicepipe.errors import NicepipeError
 from nicepipe.o3d import open3d
 from nicepipe.pipeline.camera import Camera, camera_directions
 from nicepipe.pipeline.poses import inverse, look_at
-from nicepipe.tools.tsdf import TSDFSettings, fuse_mesh, observed_bound, voxel_size_for_resolution
+from nicepipe.tools.tsdf import TSDFSettings, canonical_mesh, fuse_frames, fuse_mesh, observed_bound, voxel_size_for_resolution
 
 BOX_LO = np.array([-2.0, -1.5, 0.0])
 BOX_HI = np.array([2.0, 1.5, 2.5])
@@ -71,6 +71,50 @@ def test_fused_box_lies_on_the_walls(box_sequence: Path) -> None:
     np.testing.assert_allclose(colours.mean(0), np.array([200, 100, 50]) / 255, atol=0.02)
     # The walls seen around the room span most of the box.
     assert np.ptp(v[:, 0]) > 3.5 and np.ptp(v[:, 1]) > 2.5
+
+
+def test_repeated_fusion_gives_the_same_mesh_and_points_bit_for_bit(box_sequence: Path) -> None:
+    """Open3D extracts on several threads, in an order that changes from run to run; the
+    volume's mesh and point cloud come out sorted (``canonical_mesh``), so they do not."""
+    seq = Sequence(box_sequence)
+    settings = TSDFSettings(voxel_size=0.04, depth_max=5.0, weight_threshold=1.0)
+    meshes = [fuse_mesh(seq, seq.poses, settings) for _ in range(3)]
+    clouds = [fuse_frames(seq, seq.poses, settings).point_cloud() for _ in range(2)]
+    for mesh in meshes[1:]:
+        for attr in ("vertices", "triangles", "vertex_colors", "vertex_normals"):
+            assert np.array_equal(np.asarray(getattr(mesh, attr)), np.asarray(getattr(meshes[0], attr))), attr
+    v = np.asarray(meshes[0].vertices)
+    assert (np.diff(v[:, 0]) >= 0).all()  # sorted by x first
+    for attr in ("points", "colors", "normals"):
+        assert np.array_equal(np.asarray(getattr(clouds[1], attr)), np.asarray(getattr(clouds[0], attr))), attr
+
+
+def test_canonical_mesh_keeps_the_geometry_and_winding() -> None:
+    o3d = open3d()
+    box = o3d.geometry.TriangleMesh.create_box(1.0, 2.0, 3.0)
+    box.vertex_colors = o3d.utility.Vector3dVector(np.random.default_rng(0).random((8, 3)))
+    rng = np.random.default_rng(1)
+    perm = rng.permutation(8)
+    shuffled = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(box.vertices)[perm]),
+        o3d.utility.Vector3iVector(np.argsort(perm)[np.asarray(box.triangles)][rng.permutation(12)]),
+    )
+    shuffled.vertex_colors = o3d.utility.Vector3dVector(np.asarray(box.vertex_colors)[perm])
+    a, b = canonical_mesh(box), canonical_mesh(shuffled)
+    for attr in ("vertices", "triangles", "vertex_colors"):
+        assert np.array_equal(np.asarray(getattr(a, attr)), np.asarray(getattr(b, attr))), attr
+
+    def faces(mesh):  # each triangle as its corner positions, rotated to a canonical start (winding kept)
+        corners = np.asarray(mesh.vertices)[np.asarray(mesh.triangles)]
+        out = []
+        for tri in corners:
+            k = min(range(3), key=lambda i: tuple(tri[i]))
+            out.append(tuple(np.roll(tri, -k, axis=0).ravel()))
+        return sorted(out)
+
+    assert faces(a) == faces(box)
+    a.compute_vertex_normals(), box.compute_vertex_normals()
+    assert np.allclose(np.asarray(a.triangle_normals).sum(0), np.asarray(box.triangle_normals).sum(0))
 
 
 def test_world_to_camera_poses_give_a_wrong_surface(box_sequence: Path) -> None:
