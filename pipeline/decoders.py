@@ -192,9 +192,10 @@ class _PointFeatureMLP(nn.Module):
         The pretrained fine decoder is the case it is for: its exact-residual projection
         (``decoder_pretrain.train.project_exact_residual``) zeroes the first block, every bias, the
         skip's embedding columns and the mid feature's columns, so the residual is a function of
-        the fine feature alone. Skipping the dead inputs is the same function; measured on the
-        render benchmark (Intel Xeon, 2 threads) it takes 12 of 65 ms off a tracking batch and
-        40 of 250 ms off a mapping batch, with bit-identical outputs and feature gradients.
+        the fine feature alone. Skipping the dead inputs is the same function, with bit-identical
+        outputs and gradients (tested); with session 36's corner weights it took the render
+        benchmark's mapping batch from 276 to 251 ms and its tracking batch from 70 to 62 ms
+        (README, "Performance").
         """
         params = list(self.parameters())
         if any(p.requires_grad for p in params):
