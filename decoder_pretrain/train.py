@@ -605,10 +605,11 @@ def check_resumable(levels: list[str], config: TrainConfig, checkpoint_dir: Path
                 _load_checkpoint(path, level, config)
 
 
-def middle_checkpoint_can_be_remade(checkpoint_dir: Path, out_dir: Path, config: TrainConfig) -> bool:
-    """True when ``<out>/middle.pt`` was trained with these settings and seed (the shipped weights,
-    or a run whose checkpoints were deleted) and the fine level's middle checkpoint is missing or
-    unfinished (:func:`_unfinished_middle_step`).
+def middle_checkpoint_remake_step(checkpoint_dir: Path, out_dir: Path, config: TrainConfig) -> int | None:
+    """The step from which the fine level's middle checkpoint can be made again (0 when it is
+    missing, its step when it is an unfinished encoder phase of these settings), or None when it
+    cannot or need not be: ``<out>/middle.pt`` must have been trained with these settings and seed
+    (the shipped weights, or a run whose checkpoints were deleted).
 
     The checkpoint the fine level reads is written at the end of the middle level's encoder phase
     (its encoder: what gives the fine crops their mid features); the grid-fitting phase after it
@@ -620,13 +621,13 @@ def middle_checkpoint_can_be_remade(checkpoint_dir: Path, out_dir: Path, config:
     that remade its checkpoint, README "Determinism")."""
     shipped = Path(out_dir) / "middle.pt"
     if not shipped.is_file():
-        return False
+        return None
     try:
         if not _has_middle_key(shipped, config):
-            return False
+            return None
     except NicepipeError:
-        return False
-    return _unfinished_middle_step(checkpoint_dir, config) is not None
+        return None
+    return _unfinished_middle_step(checkpoint_dir, config)
 
 
 def _unfinished_middle_step(checkpoint_dir: Path, config: TrainConfig) -> int | None:
@@ -847,7 +848,7 @@ def pretrain(
     The fine level uses the middle level's final checkpoint and ``<out_dir>/middle.pt``, so it can
     run alone after an earlier ``middle``; when only the checkpoint is missing and ``middle.pt``
     has these settings' key, the middle level's encoder phase is run again to make it
-    (:func:`middle_checkpoint_can_be_remade`), which ``say`` is told.
+    (:func:`middle_checkpoint_remake_step`), which ``say`` is told.
     """
     order = [lvl for lvl in OCCUPANCY_LEVELS if lvl in levels]
     if not order or len(order) != len(set(levels)):
@@ -856,8 +857,8 @@ def pretrain(
     if resume:
         check_resumable(order, config, checkpoint_dir)
     fine_alone = "fine" in order and "middle" not in order
-    remake_middle = fine_alone and middle_checkpoint_can_be_remade(checkpoint_dir, out_dir, config)
-    if fine_alone and not remake_middle:
+    remake_from = middle_checkpoint_remake_step(checkpoint_dir, out_dir, config) if fine_alone else None
+    if fine_alone and remake_from is None:
         load_frozen_middle(checkpoint_dir, out_dir, config)  # fail before the slow part if the middle level is missing
     pool = RoomPool.build(training_room_seeds(config.seed, config.data.pool_rooms), config.data.surface_points, "pretrain rooms")
     held_out = RoomPool.build(held_out_room_seeds(config.validation_rooms, skip=100), config.data.surface_points, "held-out rooms")
@@ -874,11 +875,11 @@ def pretrain(
         "machine": machine(),
     }
     results: dict[str, LevelResult] = {}
-    if remake_middle:
-        steps, done = config.levels["middle"].iterations, _unfinished_middle_step(checkpoint_dir, config)
+    if remake_from is not None:
+        steps = config.levels["middle"].iterations
         if say is not None:
-            what = f"is missing: running the middle level's encoder phase again ({steps} steps)" if not done else (
-                f"stopped at step {done} of {steps}: resuming the middle level's encoder phase")
+            what = f"is missing: running the middle level's encoder phase again ({steps} steps)" if not remake_from else (
+                f"stopped at step {remake_from} of {steps}: resuming the middle level's encoder phase")
             say(f"{checkpoint_path(checkpoint_dir, 'middle')} {what} to make it; {Path(out_dir) / 'middle.pt'} is kept")
         train_level("middle", config, pool, validation_batch("middle", config, held_out), out_dir, checkpoint_dir,
                     resume=True, device=device, stop_after=steps)

@@ -25,7 +25,7 @@ from nicepipe.decoder_pretrain.train import (
     crop_geometry,
     interpolate_crops,
     load_frozen_middle,
-    middle_checkpoint_can_be_remade,
+    middle_checkpoint_remake_step,
     pretrain,
     train_level,
     validation_batch,
@@ -291,6 +291,7 @@ def test_fine_remakes_a_missing_middle_checkpoint_from_the_encoder_phase(tmp_pat
     original = torch.load(checkpoint_path(ckpt, "middle"), weights_only=False)
     shipped = (out / "middle.pt").read_bytes()
     checkpoint_path(ckpt, "middle").unlink()
+    assert middle_checkpoint_remake_step(ckpt, out, cfg) == 0  # missing: made again from step 0
     said: list[str] = []
     results = pretrain(["fine"], cfg, out, ckpt, say=said.append)
     assert len(said) == 1 and "middle.ckpt is missing: running the middle level's encoder phase again (4 steps)" in said[0]
@@ -301,17 +302,17 @@ def test_fine_remakes_a_missing_middle_checkpoint_from_the_encoder_phase(tmp_pat
     # an interrupted remake (or middle run) is resumed, not refused, and ends at the same bits
     checkpoint_path(ckpt, "middle").unlink()
     train_level("middle", cfg, pools[0], validation_batch("middle", cfg, pools[1]), out, ckpt, stop_after=2)  # the pretrain pools
-    assert middle_checkpoint_can_be_remade(ckpt, out, cfg)
+    assert middle_checkpoint_remake_step(ckpt, out, cfg) == 2
     said.clear()
     pretrain(["fine"], cfg, out, ckpt, say=said.append)
     assert len(said) == 1 and "middle.ckpt stopped at step 2 of 4: resuming the middle level's encoder phase" in said[0]
     resumed = torch.load(checkpoint_path(ckpt, "middle"), weights_only=False)
     assert resumed["iteration"] == 4 and all(torch.equal(resumed["encoder"][k], original["encoder"][k]) for k in original["encoder"])
-    assert not middle_checkpoint_can_be_remade(ckpt, out, cfg)  # finished: nothing to remake
+    assert middle_checkpoint_remake_step(ckpt, out, cfg) is None  # finished: nothing to remake
     # a middle.pt of other settings (here another seed) is not remade from: the old error
     other = replace(cfg, seed=1)
     checkpoint_path(ckpt, "middle").unlink()
-    assert not middle_checkpoint_can_be_remade(ckpt, out, other)
+    assert middle_checkpoint_remake_step(ckpt, out, other) is None
     with pytest.raises(NicepipeError, match="--level middle.*middle.pt was trained with other middle-level settings or another seed"):
         pretrain(["fine"], other, out, ckpt)
     (out / "middle.pt").write_bytes(b"not weights")  # and an unreadable one says so
