@@ -20,7 +20,9 @@ sigma(10 * logit) of labelled query points. Three things make the result usable 
 Training is deterministic for a seed: each iteration's batch comes from a generator seeded with
 (seed, level, iteration), parameters are initialised from seeded generators, and a checkpoint
 holds the model and optimiser state, so a resumed run equals an uninterrupted one bit for bit on
-the CPU.
+the CPU. What a run depends on (level settings, recipes, :class:`TrainConfig`) is in
+:mod:`~nicepipe.decoder_pretrain.settings`, the checkpoints and their settings key in
+:mod:`~nicepipe.decoder_pretrain.checkpoints`.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,24 +39,34 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from nicepipe.atomic import atomic_path
-from nicepipe.decoder_pretrain.balance import BalanceSettings, balance_penalty
-from nicepipe.decoder_pretrain.orthogonality import OrthogonalitySettings, orthogonality_penalty
+from nicepipe.decoder_pretrain.balance import balance_penalty
+from nicepipe.decoder_pretrain.checkpoints import (
+    check_resumable,
+    checkpoint_header,
+    checkpoint_path,
+    checkpoint_payload,
+    has_middle_key,
+    key_digest,
+    load_checkpoint,
+    middle_checkpoint_remake_step,
+    save_checkpoint,
+    why_middle_pt_was_not_used,
+)
+from nicepipe.decoder_pretrain.orthogonality import orthogonality_penalty
 from nicepipe.decoder_pretrain.data import (
     CropBatch,
     CropSpec,
-    DataConfig,
     RoomPool,
-    check_seed,
     held_out_room_seeds,
     sample_batch,
     seeded,
     training_room_seeds,
 )
-from nicepipe.decoder_pretrain.encoder import EncoderConfig, PointCloudEncoder, grid_table
-from nicepipe.decoder_pretrain.fit_phase import FitPhase, FitPhaseSettings
-from nicepipe.decoder_pretrain.record import KEY_OPTIONAL, PROVENANCE, code_version, command_line, read_record, settings_key, update_record
-from nicepipe.decoder_pretrain.speed_phase import SpeedPhase, SpeedPhaseSettings
+from nicepipe.decoder_pretrain.encoder import PointCloudEncoder, grid_table
+from nicepipe.decoder_pretrain.fit_phase import FitPhase
+from nicepipe.decoder_pretrain.record import PROVENANCE, code_version, command_line, read_record, update_record
+from nicepipe.decoder_pretrain.settings import LEVEL_INDEX, LevelSettings, TrainConfig
+from nicepipe.decoder_pretrain.speed_phase import SpeedPhase
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import (
     OCCUPANCY_LEVELS,
@@ -62,193 +74,10 @@ from nicepipe.pipeline.decoders import (
     DecoderArchitecture,
     OccupancyDecoder,
     load_decoder,
-    read_decoder_metadata,
     save_decoder,
 )
 from nicepipe.pipeline.grids import FeatureGrid
 from nicepipe.runtime import machine
-
-CHECKPOINT_FORMAT = "nicepipe.pretrain.checkpoint"
-LEVEL_INDEX = {lvl: i for i, lvl in enumerate(OCCUPANCY_LEVELS)}
-
-
-@dataclass(frozen=True)
-class LevelSettings:
-    """How one level is trained."""
-
-    voxel_size: float
-    """Metric voxel size of the level's grid (m): the run-time one."""
-    vertices: tuple[int, int, int]
-    """Vertex counts of a crop's grid; the crop spans (vertices - 1) * voxel_size."""
-    unet_depth: int
-    """U-Net downsamplings for this level's grids."""
-    iterations: int
-    """Optimiser steps."""
-    batch: int = 4
-    """Crops per step."""
-    cloud_points: int = 2048
-    """Input surface points per crop."""
-    query_points: int = 2048
-    """Labelled query points per crop."""
-    lr: float = 2e-3
-    """Adam learning rate (cosine decay to 5% after a short warm-up)."""
-    reg_weight: float = 0.0
-    """Weight of the zero-residual regulariser (fine level, ``residual="regularised"`` only)."""
-    residual: str = "exact"
-    """Fine level only. ``"exact"``: the fine decoder's weights are projected after every step onto
-    the subspace where f²(p, [φ¹, 0]) = 0 exactly for every p and φ¹ (no biases, no weights from the
-    point embedding or from φ¹: a bias-free ReLU network of φ² alone, f²(p, [φ¹, 0]) = f(0) = 0).
-    ``"regularised"``: all weights free, the zero-residual regulariser (``reg_weight``) penalises
-    |f²(p, [φ¹, 0])| on random points and mid features (paper, supplementary)."""
-    reg_points: int = 4096
-    """Random points per crop for the zero-residual regulariser."""
-    fit: FitPhaseSettings | None = None
-    """The grid-fitting phase after the encoder phase (:mod:`~nicepipe.decoder_pretrain.fit_phase`); None: none."""
-    speed: SpeedPhaseSettings | None = field(default=None, metadata=KEY_OPTIONAL)
-    """Coarse level: the fitting-speed phase after the grid-fitting phase
-    (:mod:`~nicepipe.decoder_pretrain.speed_phase`); None: none."""
-    balance: BalanceSettings | None = field(default=None, metadata=KEY_OPTIONAL)
-    """Coarse level: the feature-space balance regulariser, added to the encoder and grid-fitting
-    phases' losses (:mod:`~nicepipe.decoder_pretrain.balance`); None: none."""
-    orthogonality: OrthogonalitySettings | None = field(default=None, metadata=KEY_OPTIONAL)
-    """Coarse level: the orthogonality regulariser of the decoder's hidden layers, added to the
-    encoder and grid-fitting phases' losses after the balance term
-    (:mod:`~nicepipe.decoder_pretrain.orthogonality`); None: none."""
-
-    @property
-    def extent(self) -> tuple[float, float, float]:
-        return tuple((n - 1) * self.voxel_size for n in self.vertices)  # type: ignore[return-value]
-
-
-def sparse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe sparse``: a short encoder phase, then the grid-fitting phase, which
-    measured here is what makes the decoders a fast prior (see
-    :mod:`~nicepipe.decoder_pretrain.fit_phase`), with 40k fitted points per crop. About 20 minutes
-    for all three levels on this 2-core machine. The weights shipped until session 7; by ``decoders
-    eval`` a worse prior than :func:`held_out_levels`' (3 of 8 targets, README)."""
-    return {
-        "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=200, batch=8,
-                                fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=400, decoder_lr=2e-3)),
-        "middle": LevelSettings(0.32, (16, 16, 12), 2, iterations=400, batch=4,
-                                fit=FitPhaseSettings(steps=5000, slots=16, batch=10_000, grid_life=400, decoder_lr=2e-3)),
-        # 2.56 m x 2.56 m x 3.2 m: exactly 8 x 8 x 10 mid voxels, so the mid grid of a crop aligns
-        "fine": LevelSettings(0.16, (17, 17, 21), 2, iterations=300, batch=4, reg_weight=100.0,
-                              fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=600, mid_warmup=300,
-                                                   decoder_lr=2e-3, fresh_fine_optimizer=True)),
-    }
-
-
-def plain_coarse_level() -> LevelSettings:
-    """The coarse level without regularisers (the sparse recipe's; the default until session 21),
-    which ``--recipe fast-coarse`` and ``--recipe balanced-coarse`` add their phase or term to."""
-    return sparse_levels()["coarse"]
-
-
-def held_out_levels() -> dict[str, LevelSettings]:
-    """The default recipe (the shipped weights): mid and fine crops carry 200k fitted points (the
-    density of ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from,
-    more fitting steps, and the fine level continues the mid optimiser as mapping does (about 36
-    minutes here). Before sample jitter (session 7) SLAM with these weights was worse (test rooms
-    of seeds 0 / 1 / 2: 3.66 / 1.52 / 1.39 cm vs 1.30 / 1.30 / 0.96 with the sparse ones); with it
-    the two are level over rooms 0-7 (mean ATE 0.76 cm static for both, README). Fine crops with
-    the protocol's point density (50k or 25k fitted points) meet the fine ``decoders eval`` targets
-    but map worse in SLAM (docs/DECODER_PRIOR_LOG.md, session 8), so the fine crops stay at 200k.
-
-    The coarse level is the plain one with the feature-space balance term
-    (:mod:`~nicepipe.decoder_pretrain.balance`) and the orthogonality term
-    (:mod:`~nicepipe.decoder_pretrain.orthogonality`) since session 24 (made in session 21,
-    reverted there when it lost track in the frame-loss test; that was the rendering loss
-    refining the relocalised pose, which no longer happens, session 24): without them no trained
-    coarse decoder fitted a fresh grid faster than a random one (evolution strategies,
-    :func:`fast_coarse_levels`, reach about the random decoders' average); with them run seeds
-    0 / 1 / 2 reach 0.9069 / 0.9086 / 0.9071 in ``decoders eval``'s 200 steps against the random
-    baseline's 0.9050, and SLAM is level with the plain level's decoder (rooms 0-7 x run seeds
-    0-2, static and with a moving object; frame-loss rooms 3-11 x run seeds 0-2;
-    docs/DECODER_PRIOR_LOG.md, sessions 21 and 24). 7 of 8
-    ``decoders eval`` targets (sparse: 3)."""
-    levels = sparse_levels()
-    dense = {"region_points": 200_000, "held_out_points": 100_000}
-    mid, fine = levels["middle"], levels["fine"]
-    return {
-        "coarse": replace(plain_coarse_level(), balance=BalanceSettings(), orthogonality=OrthogonalitySettings()),
-        "middle": replace(mid, fit=replace(mid.fit, steps=12_000, grid_life=200, **dense)),
-        "fine": replace(fine, fit=replace(fine.fit, steps=6000, mid_warmup=200, decoder_lr=1e-2, fresh_fine_optimizer=False, **dense)),
-    }
-
-
-def mixed_fine_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe mixed-fine``: :func:`held_out_levels` with fine crops that take 50k and
-    200k fitted points in turn (coarse and mid identical, so ``--level fine`` continues from a
-    default run's middle checkpoint and ``middle.pt``). Meets the fine ``decoders eval`` targets
-    (0.9710 / 0.9013 on the protocol rooms, shipped 0.9638 / 0.8889) and maps as well without
-    moving objects, but worse with one (session 9, rooms 0-7 x 3 run seeds: mean ATE 0.789 vs
-    0.768 cm static, 0.846 vs 0.774 cm moving object; docs/DECODER_PRIOR_LOG.md), so it is not the default.
-    Re-made on another CPU type against that CPU's own default fine level (session 27): 0.9731 /
-    0.9047, and +0.133 cm over 32 runs (t 3.60), +0.149 with the moving object."""
-    levels = held_out_levels()
-    fine = levels["fine"]
-    return {**levels, "fine": replace(fine, fit=replace(fine.fit, region_points_cycle=(50_000, 200_000)))}
-
-
-COARSE_SPEED_UPDATES = 100
-"""Fitting-speed updates of ``--recipe fast-coarse`` (:mod:`~nicepipe.decoder_pretrain.speed_phase`)."""
-
-
-def fast_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the plain coarse level
-    (:func:`plain_coarse_level`) and the fitting-speed phase after its grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
-    enough). Measured on an AMD EPYC (AVX2), 2 threads: 100 updates (12.3 min; the coarse level
-    13.9 min instead of 1.7) lift the coarse 200-step IoU on ``decoders eval``'s rooms from 0.8779
-    (the same run without them) to 0.9016, still below the random baseline's 0.9050, and would put
-    ``pretrain --level all`` at 59 min there (the issue allows 60), so it is not the default
-    (README, "Status of the decoder prior")."""
-    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
-
-
-def balanced_coarse_levels() -> dict[str, LevelSettings]:
-    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the plain coarse level and
-    the feature-space balance regulariser alone in its encoder and grid-fitting phases (mid and
-    fine identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
-    says why, docs/DECODER_PRIOR_LOG.md what it measured): the default's coarse level without the
-    orthogonality term (session 16's recipe)."""
-    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), balance=BalanceSettings())}
-
-
-RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels, "fast-coarse": fast_coarse_levels,
-           "balanced-coarse": balanced_coarse_levels}
-"""``nicepipe pretrain --recipe``: named level settings (the first is the default)."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a pretraining run depends on (recorded beside the weights)."""
-
-    seed: int = 0
-    data: DataConfig = field(default_factory=DataConfig)
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    levels: dict[str, LevelSettings] = field(default_factory=held_out_levels)
-    validation_rooms: int = 2
-    """Held-out rooms for the IoU shown while training."""
-    validation_crops: int = 8
-    eval_every: int = 100
-    """Held-out IoU every this many steps (and at the end)."""
-    checkpoint_every: int = 250
-    """Checkpoint every this many steps (and at the end)."""
-
-    def __post_init__(self) -> None:
-        check_seed(self.seed)  # before the CLI creates the seed's checkpoint folder
-
-    def with_iterations(self, iterations: int) -> "TrainConfig":
-        if iterations <= 0:
-            raise NicepipeError(f"--iters must be positive, got {iterations}")
-        def cut(v: LevelSettings) -> LevelSettings:
-            fit = replace(v.fit, steps=iterations, grid_life=min(v.fit.grid_life, max(2, iterations)),
-                          mid_warmup=min(v.fit.mid_warmup, max(1, iterations // 2))) if v.fit is not None else None
-            speed = replace(v.speed, iterations=min(v.speed.iterations, iterations), fit_steps=min(v.speed.fit_steps, iterations),
-                            fit_points=min(v.speed.fit_points, 20_000), test_points=min(v.speed.test_points, 10_000)) if v.speed is not None else None
-            return replace(v, iterations=iterations, fit=fit, speed=speed)
-
-        return replace(self, levels={k: cut(v) for k, v in self.levels.items()})
 
 
 @dataclass
@@ -431,38 +260,6 @@ def _shown(metric: float) -> str:
     return "-" if math.isnan(metric) else f"{metric:.3f}"
 
 
-def _checkpoint_header(level: str, it: int, config: TrainConfig) -> dict[str, Any]:
-    """What every phase's checkpoint starts with (``_load_checkpoint`` checks it)."""
-    return {"format": CHECKPOINT_FORMAT, "level": level, "iteration": it, "config": _level_key(config, level)}
-
-
-def _checkpoint_payload(level: str, it: int, config: TrainConfig, encoder, decoder, optimizer, history) -> dict[str, Any]:  # noqa: ANN001
-    return {
-        **_checkpoint_header(level, it, config),
-        "encoder": encoder.state_dict(),
-        "decoder": decoder.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "history": history,
-    }
-
-
-def _level_key(config: TrainConfig, level: str) -> dict[str, Any]:
-    """What a level's result depends on (a checkpoint made with anything else is refused). A
-    settings field added later keeps older keys valid when marked :data:`~nicepipe.decoder_pretrain.record.KEY_OPTIONAL`."""
-    d = settings_key(config)
-    key = {"seed": d["seed"], "data": d["data"], "encoder": d["encoder"], level: d["levels"][level]}
-    if level == "fine":
-        key["middle"] = d["levels"]["middle"]
-    return key
-
-
-def _key_digest(config: TrainConfig, level: str) -> str:
-    import hashlib
-    import json
-
-    return hashlib.sha256(json.dumps(_level_key(config, level), sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
 def tail_loss(losses: list[float]) -> float:
     """A level's recorded loss: the mean over its last tenth of steps (one step's loss is noisy)."""
     tail = losses[-max(1, len(losses) // 10):]
@@ -500,7 +297,7 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
     path = Path(checkpoint_dir) / f"{level}.fit.ckpt"
     start, losses = 0, []
     if resume and path.is_file():
-        payload = _load_checkpoint(path, level, config)
+        payload = load_checkpoint(path, level, config)
         try:
             phase.load_state_dict(payload["phase"])
         except NicepipeError as exc:
@@ -518,7 +315,7 @@ def _fit_phase(level: str, config: TrainConfig, settings: LevelSettings, decoder
         bar.set_postfix(loss=f"{out['bce']:.4f}", fit_iou=_shown(fit_iou))
         stopping = stop_after is not None and done >= stop_after
         if done % config.checkpoint_every == 0 or done == fit.steps or stopping:
-            _save_checkpoint(path, {**_checkpoint_header(level, done, config), "phase": phase.state_dict(), "losses": losses})
+            save_checkpoint(path, {**checkpoint_header(level, done, config), "phase": phase.state_dict(), "losses": losses})
         if stopping:
             bar.close()
             return None
@@ -539,7 +336,7 @@ def _speed_phase(level: str, config: TrainConfig, settings: LevelSettings, decod
     path = Path(checkpoint_dir) / f"{level}.speed.ckpt"
     history: list[dict[str, float]] = []
     if resume and path.is_file():
-        payload = _load_checkpoint(path, level, config)
+        payload = load_checkpoint(path, level, config)
         phase.load_state_dict(payload["phase"])
         history = list(payload["history"])
     bar = progress(range(phase.done, speed.iterations), total=speed.iterations - phase.done,
@@ -552,7 +349,7 @@ def _speed_phase(level: str, config: TrainConfig, settings: LevelSettings, decod
         done = phase.done
         stopping = stop_after is not None and done >= stop_after
         # an update takes seconds and its state is a few small tensors: checkpoint after every one
-        _save_checkpoint(path, {**_checkpoint_header(level, done, config), "phase": phase.state_dict(), "history": history})
+        save_checkpoint(path, {**checkpoint_header(level, done, config), "phase": phase.state_dict(), "history": history})
         if stopping:
             bar.close()
             return None
@@ -562,115 +359,15 @@ def _speed_phase(level: str, config: TrainConfig, settings: LevelSettings, decod
             "speed_centre_iou_last": float(np.mean([h["centre_iou"] for h in last]))}
 
 
-def checkpoint_path(checkpoint_dir: Path, level: str) -> Path:
-    return Path(checkpoint_dir) / f"{level}.ckpt"
-
-
-def _save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-
-
-RESUME_REMEDY = "delete it or run without --resume"
-
-
-def _load_checkpoint(path: Path, level: str, config: TrainConfig, remedy: str = RESUME_REMEDY) -> dict[str, Any]:
-    """The checkpoint at ``path`` if it is ``level``'s and was made with ``config``'s settings;
-    else an error that ends with ``remedy`` (what the caller's user can do about it)."""
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a broken file
-        raise NicepipeError(f"pretrain checkpoint {path} is not readable ({type(exc).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT or payload.get("level") != level:
-        raise NicepipeError(f"{path} is not a pretraining checkpoint of the {level!r} level")
-    saved, now = payload.get("config", {}), _level_key(config, level)
-    if saved != now:
-        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-        raise NicepipeError(f"pretrain checkpoint {path} was made with other settings ({', '.join(diff)} differ); {remedy}")
-    return payload
-
-
-def phase_checkpoint_paths(checkpoint_dir: Path, level: str) -> list[Path]:
-    """The checkpoints of ``level``'s phases (encoder, grid fitting, fitting speed) that ``--resume`` reads."""
-    return [checkpoint_path(checkpoint_dir, level), Path(checkpoint_dir) / f"{level}.fit.ckpt", Path(checkpoint_dir) / f"{level}.speed.ckpt"]
-
-
-def check_resumable(levels: list[str], config: TrainConfig, checkpoint_dir: Path) -> None:
-    """Refuse, before any level trains, a checkpoint of the requested levels that ``--resume``
-    would refuse later: otherwise a stale fine checkpoint is found only after the coarse and
-    middle levels have trained (about half an hour) and replaced their weights."""
-    for level in levels:
-        for path in phase_checkpoint_paths(checkpoint_dir, level):
-            if path.is_file():
-                _load_checkpoint(path, level, config)
-
-
-def middle_checkpoint_remake_step(checkpoint_dir: Path, out_dir: Path, config: TrainConfig) -> int | None:
-    """The step from which the fine level's middle checkpoint can be made again (0 when it is
-    missing, its step when it is an unfinished encoder phase of these settings), or None when it
-    cannot or need not be: ``<out>/middle.pt`` must have been trained with these settings and seed
-    (the shipped weights, or a run whose checkpoints were deleted).
-
-    The checkpoint the fine level reads is written at the end of the middle level's encoder phase
-    (its encoder: what gives the fine crops their mid features); the grid-fitting phase after it
-    changes only the decoder, which comes from ``middle.pt``. So the encoder phase alone (400
-    steps, about 35 s at 1 thread, against about 25 minutes for the whole level) makes the
-    checkpoint again, as the same seed made it the first time, on the same CPU type and thread
-    count: elsewhere the encoder differs in its last bits, and so does the fine level trained on
-    it (session 27: the shipped ``middle.pt`` came from another CPU type than the AVX-512 EPYC
-    that remade its checkpoint, README "Determinism")."""
-    shipped = Path(out_dir) / "middle.pt"
-    if not shipped.is_file():
-        return None
-    try:
-        if not _has_middle_key(shipped, config):
-            return None
-    except NicepipeError:
-        return None
-    return _unfinished_middle_step(checkpoint_dir, config)
-
-
-def _unfinished_middle_step(checkpoint_dir: Path, config: TrainConfig) -> int | None:
-    """The step the middle checkpoint stopped at when it is missing (0) or an unfinished encoder
-    phase of these settings (an interrupted remake, or an interrupted middle run, which the
-    remake resumes); None when it is finished or of other settings."""
-    path = checkpoint_path(checkpoint_dir, "middle")
-    if not path.is_file():
-        return 0
-    try:
-        step = int(_load_checkpoint(path, "middle", config)["iteration"])
-    except NicepipeError:
-        return None
-    return step if step < config.levels["middle"].iterations else None
-
-
-def _why_middle_pt_was_not_used(out_dir: Path, config: TrainConfig) -> str:
-    """Why ``<out>/middle.pt``, if there is one, could not stand in for the missing checkpoint."""
-    shipped = out_dir / "middle.pt"
-    if not shipped.is_file():
-        return ""
-    try:
-        if not _has_middle_key(shipped, config):
-            return f"; {shipped} was trained with other middle-level settings or another seed, so it cannot stand in"
-    except NicepipeError as exc:
-        return f"; {shipped} cannot stand in: {exc}"
-    return ""
-
-
-def _has_middle_key(path: Path, config: TrainConfig) -> bool:
-    """Whether the middle weights at ``path`` were trained with ``config``'s middle settings and seed."""
-    return read_decoder_metadata(path).get("config_key") == _key_digest(config, "middle")
-
-
 def load_frozen_middle(checkpoint_dir: Path, out_dir: Path, config: TrainConfig, device: torch.device | str = "cpu") -> FrozenMiddle:
     """The finished middle level (encoder from its checkpoint, decoder = ``<out>/middle.pt``)."""
     path = checkpoint_path(checkpoint_dir, "middle")
     if not path.is_file():
         raise NicepipeError(
             f"the fine level needs the trained middle level: {path} not found (run `nicepipe pretrain --level middle` first)"
-            + _why_middle_pt_was_not_used(Path(out_dir), config)
+            + why_middle_pt_was_not_used(Path(out_dir), config)
         )
-    payload = _load_checkpoint(path, "middle", config, remedy="retrain the middle level (`nicepipe pretrain --level middle`), "
+    payload = load_checkpoint(path, "middle", config, remedy="retrain the middle level (`nicepipe pretrain --level middle`), "
                                "or delete the checkpoint so that a middle.pt made with these settings can remake it")
     settings = config.levels["middle"]
     if payload["iteration"] != settings.iterations:
@@ -680,7 +377,7 @@ def load_frozen_middle(checkpoint_dir: Path, out_dir: Path, config: TrainConfig,
     decoder.load_state_dict(payload["decoder"])
     shipped_path = Path(out_dir) / "middle.pt"
     shipped = load_decoder(shipped_path, "middle", DecoderArchitecture(feature_dim=config.encoder.out_features))
-    if not _has_middle_key(shipped_path, config):
+    if not has_middle_key(shipped_path, config):
         raise NicepipeError(f"{shipped_path} was not trained with these settings and seed; retrain the middle level")
     for module in (encoder, decoder, shipped):
         module.requires_grad_(False).eval().to(device)
@@ -732,7 +429,7 @@ def train_level(
     ckpt = checkpoint_path(checkpoint_dir, level)
     start, history = 0, []
     if resume and ckpt.is_file():
-        payload = _load_checkpoint(ckpt, level, config)
+        payload = load_checkpoint(ckpt, level, config)
         encoder.load_state_dict(payload["encoder"])
         decoder.load_state_dict(payload["decoder"])
         optimizer.load_state_dict(payload["optimizer"])
@@ -779,7 +476,7 @@ def train_level(
         bar.set_postfix(loss=f"{entry['loss']:.4f}", iou=_shown(val_iou))
         stopping = stop_after is not None and done >= stop_after
         if done % config.checkpoint_every == 0 or done == settings.iterations or stopping:
-            _save_checkpoint(ckpt, _checkpoint_payload(level, done, config, encoder, decoder, optimizer, history))
+            save_checkpoint(ckpt, checkpoint_payload(level, done, config, encoder, decoder, optimizer, history))
         if stopping:
             bar.close()
             return None
@@ -810,7 +507,7 @@ def train_level(
     metadata = {
         "level": level,
         "seed": config.seed,
-        "config_key": _key_digest(config, level),
+        "config_key": key_digest(config, level),
         "iterations": settings.iterations,
         "fit_steps": settings.fit.steps if settings.fit is not None else 0,
         "speed_updates": settings.speed.iterations if settings.speed is not None else 0,

@@ -60,7 +60,8 @@ def pretrain(obj, level, iters, out, seed, resume, rooms, threads, recipe) -> No
 
     import torch
 
-    from nicepipe.decoder_pretrain.train import RECIPES, TrainConfig, pretrain as run_pretrain
+    from nicepipe.decoder_pretrain.settings import RECIPES, TrainConfig
+    from nicepipe.decoder_pretrain.train import pretrain as run_pretrain
     from nicepipe.errors import NicepipeError
     from nicepipe.pipeline.commands.options import check_threads
     from nicepipe.pipeline.workspace import ensure_writable_dir

@@ -11,7 +11,7 @@ import torch
 
 from nicepipe.decoder_pretrain.balance import BalanceSettings, balance_penalty, occupied_fraction
 from nicepipe.decoder_pretrain.record import settings_key
-from nicepipe.decoder_pretrain.train import RECIPES, held_out_levels, plain_coarse_level
+from nicepipe.decoder_pretrain.settings import RECIPES, held_out_levels, plain_coarse_level
 from nicepipe.pipeline.decoders import OccupancyDecoder
 
 

@@ -11,7 +11,7 @@ import torch
 from nicepipe.decoder_pretrain.balance import BalanceSettings
 from nicepipe.decoder_pretrain.orthogonality import OrthogonalitySettings, hidden_weights, orthogonality_penalty
 from nicepipe.decoder_pretrain.record import settings_key
-from nicepipe.decoder_pretrain.train import RECIPES, held_out_levels, plain_coarse_level
+from nicepipe.decoder_pretrain.settings import RECIPES, held_out_levels, plain_coarse_level
 from nicepipe.pipeline.decoders import OccupancyDecoder
 
 

@@ -17,17 +17,10 @@ import pytest
 import torch
 
 from nicepipe.decoder_pretrain.record import repository_root
-from nicepipe.decoder_pretrain.train import (
-    RoomPool,
-    TrainConfig,
-    _key_digest,
-    checkpoint_path,
-    held_out_room_seeds,
-    tail_loss,
-    train_level,
-    training_room_seeds,
-    validation_batch,
-)
+from nicepipe.decoder_pretrain.checkpoints import checkpoint_path, key_digest
+from nicepipe.decoder_pretrain.data import RoomPool, held_out_room_seeds, training_room_seeds
+from nicepipe.decoder_pretrain.settings import TrainConfig
+from nicepipe.decoder_pretrain.train import tail_loss, train_level, validation_batch
 from nicepipe.runtime import machine
 
 pytestmark = pytest.mark.slow
@@ -55,7 +48,7 @@ def test_shipped_coarse_encoder_phase_is_reproduced(tmp_path, one_torch_thread):
         pytest.skip(f"the shipped {level} level was made on {[made_on.get(k) for k in where]} with "
                     f"{entry.get('torch_threads')} threads; this is {[here[k] for k in where]}")
     config = TrainConfig(seed=entry["seed"])  # the default recipe, as the shipped weights must be
-    assert _key_digest(config, level) == entry["config_key"], "the shipped level is not the default recipe's"
+    assert key_digest(config, level) == entry["config_key"], "the shipped level is not the default recipe's"
     pool = RoomPool.build(training_room_seeds(config.seed, config.data.pool_rooms), config.data.surface_points, "pretrain rooms")
     held = RoomPool.build(held_out_room_seeds(config.validation_rooms, skip=100), config.data.surface_points, "held-out rooms")
     steps = config.levels[level].iterations

@@ -11,7 +11,8 @@ import torch
 
 from nicepipe.decoder_pretrain.data import RoomPool, seeded, training_room_seeds
 from nicepipe.decoder_pretrain.speed_phase import SpeedPhase, SpeedPhaseSettings, tensor_scales
-from nicepipe.decoder_pretrain.train import TrainConfig, held_out_levels, occupancy_bce, plain_coarse_level
+from nicepipe.decoder_pretrain.settings import RECIPES, TrainConfig, held_out_levels, plain_coarse_level
+from nicepipe.decoder_pretrain.train import occupancy_bce
 from nicepipe.pipeline.decoders import OccupancyDecoder
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -96,7 +97,6 @@ def test_deterministic_and_resume_equals_uninterrupted(pool):
 
 
 def test_only_the_fast_coarse_recipes_coarse_level_has_a_speed_phase():
-    from nicepipe.decoder_pretrain.train import RECIPES
 
     fast = RECIPES["fast-coarse"]()
     assert fast["coarse"].speed is not None and fast["coarse"].speed.iterations > 0

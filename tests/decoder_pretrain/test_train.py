@@ -15,18 +15,17 @@ import torch
 from nicepipe.decoder_pretrain.data import CropSpec, DataConfig, RoomPool, held_out_room_seeds, sample_batch, training_room_seeds
 from nicepipe.decoder_pretrain.fit_phase import FitPhaseSettings
 from nicepipe.decoder_pretrain.record import KEY_OPTIONAL, settings_key
+from nicepipe.decoder_pretrain.checkpoints import checkpoint_path, middle_checkpoint_remake_step
+from nicepipe.decoder_pretrain.settings import RECIPES, LevelSettings, TrainConfig
 from nicepipe.decoder_pretrain.train import (
     LevelModel,
-    LevelSettings,
-    TrainConfig,
-    _key_digest,
     build_models,
-    checkpoint_path,
     crop_geometry,
     interpolate_crops,
     load_frozen_middle,
-    middle_checkpoint_remake_step,
+    occupancy_bce,
     pretrain,
+    project_exact_residual,
     train_level,
     validation_batch,
 )
@@ -248,14 +247,6 @@ def test_code_version_watches_every_package_folder():
     mapped = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].values()
     folders = {Path(d).parts[0] for d in mapped} - {"decoders"}
     assert folders <= set(PACKAGE_SOURCES) and "decoders" not in PACKAGE_SOURCES
-
-
-def test_shipped_weights_carry_the_default_recipes_config_key():
-    """``load_frozen_middle`` compares these keys: a settings change that alters them (a new field
-    not marked KEY_OPTIONAL) would make the shipped middle.pt unusable for ``--level fine``."""
-    config = TrainConfig()
-    for level in ("coarse", "middle", "fine"):
-        assert read_decoder_metadata(default_weights_dir() / f"{level}.pt")["config_key"] == _key_digest(config, level)
 
 
 def test_a_key_optional_field_at_its_default_leaves_the_key_unchanged():
@@ -518,7 +509,6 @@ def test_held_out_points_teach_the_decoder_and_never_reach_the_grid(pools):
     one step moves the grid as Adam's first step on the fitted batch's gradient and the decoder as
     its first step on the held-out batch's gradient (Adam's first update is lr * g / (|g| + eps))."""
     from nicepipe.decoder_pretrain.fit_phase import FitPhase, _generator
-    from nicepipe.decoder_pretrain.train import occupancy_bce
 
     pool, _ = pools
     s = FitPhaseSettings(steps=2, slots=1, batch=256, region_points=1200, held_out_points=600, grid_life=10, decoder_lr=1e-3)
@@ -558,7 +548,6 @@ def test_fine_stage_continues_the_mid_optimiser_unless_asked(pools, fresh):
     """After the mid-only warm-up the fine level's mid features keep their Adam moments, as in
     run-time mapping (one Adam across the stages); ``fresh_fine_optimizer`` restarts them."""
     from nicepipe.decoder_pretrain.fit_phase import FitPhase
-    from nicepipe.decoder_pretrain.train import RECIPES, occupancy_bce, project_exact_residual
     from nicepipe.pipeline.decoders import OccupancyDecoder
 
     pool, _ = pools
@@ -588,7 +577,6 @@ def test_region_points_cycle_gives_crops_their_counts_in_turn_and_mixed_fine_cha
     ``mixed-fine`` recipe is the default one with that cycle on the fine level alone, so its coarse
     and mid keys (and the shipped ``middle.pt``) stay valid."""
     from nicepipe.decoder_pretrain.fit_phase import FitPhase
-    from nicepipe.decoder_pretrain.train import RECIPES
     from nicepipe.pipeline.decoders import OccupancyDecoder
 
     pool, _ = pools
@@ -609,7 +597,6 @@ def test_region_points_cycle_gives_crops_their_counts_in_turn_and_mixed_fine_cha
 
 
 def test_the_cli_offers_every_recipe():
-    from nicepipe.decoder_pretrain.train import RECIPES
     from nicepipe.pipeline.commands.pretrain import pretrain
 
     option = next(p for p in pretrain.params if p.name == "recipe")

@@ -1,0 +1,202 @@
+"""What a pretraining run depends on: each level's settings, the named recipes of ``nicepipe
+pretrain --recipe``, and the run's :class:`TrainConfig` (recorded beside the weights, and hashed
+into the key that checkpoints and weight files carry, :mod:`~nicepipe.decoder_pretrain.checkpoints`).
+
+The recipes' docstrings say what each one measured; docs/DECODER_PRIOR_LOG.md has the experiments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from nicepipe.decoder_pretrain.balance import BalanceSettings
+from nicepipe.decoder_pretrain.data import DataConfig, check_seed
+from nicepipe.decoder_pretrain.encoder import EncoderConfig
+from nicepipe.decoder_pretrain.fit_phase import FitPhaseSettings
+from nicepipe.decoder_pretrain.orthogonality import OrthogonalitySettings
+from nicepipe.decoder_pretrain.record import KEY_OPTIONAL
+from nicepipe.decoder_pretrain.speed_phase import SpeedPhaseSettings
+from nicepipe.errors import NicepipeError
+from nicepipe.pipeline.decoders import OCCUPANCY_LEVELS
+
+LEVEL_INDEX = {lvl: i for i, lvl in enumerate(OCCUPANCY_LEVELS)}
+"""A level's place in the seed streams (batches, initialisation) of a pretraining run."""
+
+
+@dataclass(frozen=True)
+class LevelSettings:
+    """How one level is trained."""
+
+    voxel_size: float
+    """Metric voxel size of the level's grid (m): the run-time one."""
+    vertices: tuple[int, int, int]
+    """Vertex counts of a crop's grid; the crop spans (vertices - 1) * voxel_size."""
+    unet_depth: int
+    """U-Net downsamplings for this level's grids."""
+    iterations: int
+    """Optimiser steps."""
+    batch: int = 4
+    """Crops per step."""
+    cloud_points: int = 2048
+    """Input surface points per crop."""
+    query_points: int = 2048
+    """Labelled query points per crop."""
+    lr: float = 2e-3
+    """Adam learning rate (cosine decay to 5% after a short warm-up)."""
+    reg_weight: float = 0.0
+    """Weight of the zero-residual regulariser (fine level, ``residual="regularised"`` only)."""
+    residual: str = "exact"
+    """Fine level only. ``"exact"``: the fine decoder's weights are projected after every step onto
+    the subspace where f²(p, [φ¹, 0]) = 0 exactly for every p and φ¹ (no biases, no weights from the
+    point embedding or from φ¹: a bias-free ReLU network of φ² alone, f²(p, [φ¹, 0]) = f(0) = 0).
+    ``"regularised"``: all weights free, the zero-residual regulariser (``reg_weight``) penalises
+    |f²(p, [φ¹, 0])| on random points and mid features (paper, supplementary)."""
+    reg_points: int = 4096
+    """Random points per crop for the zero-residual regulariser."""
+    fit: FitPhaseSettings | None = None
+    """The grid-fitting phase after the encoder phase (:mod:`~nicepipe.decoder_pretrain.fit_phase`); None: none."""
+    speed: SpeedPhaseSettings | None = field(default=None, metadata=KEY_OPTIONAL)
+    """Coarse level: the fitting-speed phase after the grid-fitting phase
+    (:mod:`~nicepipe.decoder_pretrain.speed_phase`); None: none."""
+    balance: BalanceSettings | None = field(default=None, metadata=KEY_OPTIONAL)
+    """Coarse level: the feature-space balance regulariser, added to the encoder and grid-fitting
+    phases' losses (:mod:`~nicepipe.decoder_pretrain.balance`); None: none."""
+    orthogonality: OrthogonalitySettings | None = field(default=None, metadata=KEY_OPTIONAL)
+    """Coarse level: the orthogonality regulariser of the decoder's hidden layers, added to the
+    encoder and grid-fitting phases' losses after the balance term
+    (:mod:`~nicepipe.decoder_pretrain.orthogonality`); None: none."""
+
+    @property
+    def extent(self) -> tuple[float, float, float]:
+        return tuple((n - 1) * self.voxel_size for n in self.vertices)  # type: ignore[return-value]
+
+
+def sparse_levels() -> dict[str, LevelSettings]:
+    """``pretrain --recipe sparse``: a short encoder phase, then the grid-fitting phase, which
+    measured here is what makes the decoders a fast prior (see
+    :mod:`~nicepipe.decoder_pretrain.fit_phase`), with 40k fitted points per crop. About 20 minutes
+    for all three levels on this 2-core machine. The weights shipped until session 7; by ``decoders
+    eval`` a worse prior than :func:`held_out_levels`' (3 of 8 targets, README)."""
+    return {
+        "coarse": LevelSettings(2.0, (6, 6, 3), 0, iterations=200, batch=8,
+                                fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=400, decoder_lr=2e-3)),
+        "middle": LevelSettings(0.32, (16, 16, 12), 2, iterations=400, batch=4,
+                                fit=FitPhaseSettings(steps=5000, slots=16, batch=10_000, grid_life=400, decoder_lr=2e-3)),
+        # 2.56 m x 2.56 m x 3.2 m: exactly 8 x 8 x 10 mid voxels, so the mid grid of a crop aligns
+        "fine": LevelSettings(0.16, (17, 17, 21), 2, iterations=300, batch=4, reg_weight=100.0,
+                              fit=FitPhaseSettings(steps=3000, slots=8, batch=10_000, grid_life=600, mid_warmup=300,
+                                                   decoder_lr=2e-3, fresh_fine_optimizer=True)),
+    }
+
+
+def plain_coarse_level() -> LevelSettings:
+    """The coarse level without regularisers (the sparse recipe's; the default until session 21),
+    which ``--recipe fast-coarse`` and ``--recipe balanced-coarse`` add their phase or term to."""
+    return sparse_levels()["coarse"]
+
+
+def held_out_levels() -> dict[str, LevelSettings]:
+    """The default recipe (the shipped weights): mid and fine crops carry 200k fitted points (the
+    density of ``decoders eval``'s fitting pool) and 100k held-out points the decoder learns from,
+    more fitting steps, and the fine level continues the mid optimiser as mapping does (about 36
+    minutes here). Before sample jitter (session 7) SLAM with these weights was worse (test rooms
+    of seeds 0 / 1 / 2: 3.66 / 1.52 / 1.39 cm vs 1.30 / 1.30 / 0.96 with the sparse ones); with it
+    the two are level over rooms 0-7 (mean ATE 0.76 cm static for both, README). Fine crops with
+    the protocol's point density (50k or 25k fitted points) meet the fine ``decoders eval`` targets
+    but map worse in SLAM (docs/DECODER_PRIOR_LOG.md, session 8), so the fine crops stay at 200k.
+
+    The coarse level is the plain one with the feature-space balance term
+    (:mod:`~nicepipe.decoder_pretrain.balance`) and the orthogonality term
+    (:mod:`~nicepipe.decoder_pretrain.orthogonality`) since session 24 (made in session 21,
+    reverted there when it lost track in the frame-loss test; that was the rendering loss
+    refining the relocalised pose, which no longer happens, session 24): without them no trained
+    coarse decoder fitted a fresh grid faster than a random one (evolution strategies,
+    :func:`fast_coarse_levels`, reach about the random decoders' average); with them run seeds
+    0 / 1 / 2 reach 0.9069 / 0.9086 / 0.9071 in ``decoders eval``'s 200 steps against the random
+    baseline's 0.9050, and SLAM is level with the plain level's decoder (rooms 0-7 x run seeds
+    0-2, static and with a moving object; frame-loss rooms 3-11 x run seeds 0-2;
+    docs/DECODER_PRIOR_LOG.md, sessions 21 and 24). 7 of 8
+    ``decoders eval`` targets (sparse: 3)."""
+    levels = sparse_levels()
+    dense = {"region_points": 200_000, "held_out_points": 100_000}
+    mid, fine = levels["middle"], levels["fine"]
+    return {
+        "coarse": replace(plain_coarse_level(), balance=BalanceSettings(), orthogonality=OrthogonalitySettings()),
+        "middle": replace(mid, fit=replace(mid.fit, steps=12_000, grid_life=200, **dense)),
+        "fine": replace(fine, fit=replace(fine.fit, steps=6000, mid_warmup=200, decoder_lr=1e-2, fresh_fine_optimizer=False, **dense)),
+    }
+
+
+def mixed_fine_levels() -> dict[str, LevelSettings]:
+    """``pretrain --recipe mixed-fine``: :func:`held_out_levels` with fine crops that take 50k and
+    200k fitted points in turn (coarse and mid identical, so ``--level fine`` continues from a
+    default run's middle checkpoint and ``middle.pt``). Meets the fine ``decoders eval`` targets
+    (0.9710 / 0.9013 on the protocol rooms, shipped 0.9638 / 0.8889) and maps as well without
+    moving objects, but worse with one (session 9, rooms 0-7 x 3 run seeds: mean ATE 0.789 vs
+    0.768 cm static, 0.846 vs 0.774 cm moving object; docs/DECODER_PRIOR_LOG.md), so it is not the default.
+    Re-made on another CPU type against that CPU's own default fine level (session 27): 0.9731 /
+    0.9047, and +0.133 cm over 32 runs (t 3.60), +0.149 with the moving object."""
+    levels = held_out_levels()
+    fine = levels["fine"]
+    return {**levels, "fine": replace(fine, fit=replace(fine.fit, region_points_cycle=(50_000, 200_000)))}
+
+
+COARSE_SPEED_UPDATES = 100
+"""Fitting-speed updates of ``--recipe fast-coarse`` (:mod:`~nicepipe.decoder_pretrain.speed_phase`)."""
+
+
+def fast_coarse_levels() -> dict[str, LevelSettings]:
+    """``pretrain --recipe fast-coarse``: :func:`held_out_levels` with the plain coarse level
+    (:func:`plain_coarse_level`) and the fitting-speed phase after its grid-fitting phase (mid and fine identical, so ``--level coarse`` alone is
+    enough). Measured on an AMD EPYC (AVX2), 2 threads: 100 updates (12.3 min; the coarse level
+    13.9 min instead of 1.7) lift the coarse 200-step IoU on ``decoders eval``'s rooms from 0.8779
+    (the same run without them) to 0.9016, still below the random baseline's 0.9050, and would put
+    ``pretrain --level all`` at 59 min there (the issue allows 60), so it is not the default
+    (README, "Status of the decoder prior")."""
+    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), speed=SpeedPhaseSettings(iterations=COARSE_SPEED_UPDATES))}
+
+
+def balanced_coarse_levels() -> dict[str, LevelSettings]:
+    """``pretrain --recipe balanced-coarse``: :func:`held_out_levels` with the plain coarse level and
+    the feature-space balance regulariser alone in its encoder and grid-fitting phases (mid and
+    fine identical, so ``--level coarse`` alone is enough; :mod:`~nicepipe.decoder_pretrain.balance`
+    says why, docs/DECODER_PRIOR_LOG.md what it measured): the default's coarse level without the
+    orthogonality term (session 16's recipe)."""
+    return {**held_out_levels(), "coarse": replace(plain_coarse_level(), balance=BalanceSettings())}
+
+
+RECIPES = {"held-out": held_out_levels, "sparse": sparse_levels, "mixed-fine": mixed_fine_levels, "fast-coarse": fast_coarse_levels,
+           "balanced-coarse": balanced_coarse_levels}
+"""``nicepipe pretrain --recipe``: named level settings (the first is the default)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a pretraining run depends on (recorded beside the weights)."""
+
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    levels: dict[str, LevelSettings] = field(default_factory=held_out_levels)
+    validation_rooms: int = 2
+    """Held-out rooms for the IoU shown while training."""
+    validation_crops: int = 8
+    eval_every: int = 100
+    """Held-out IoU every this many steps (and at the end)."""
+    checkpoint_every: int = 250
+    """Checkpoint every this many steps (and at the end)."""
+
+    def __post_init__(self) -> None:
+        check_seed(self.seed)  # before the CLI creates the seed's checkpoint folder
+
+    def with_iterations(self, iterations: int) -> "TrainConfig":
+        if iterations <= 0:
+            raise NicepipeError(f"--iters must be positive, got {iterations}")
+        def cut(v: LevelSettings) -> LevelSettings:
+            fit = replace(v.fit, steps=iterations, grid_life=min(v.fit.grid_life, max(2, iterations)),
+                          mid_warmup=min(v.fit.mid_warmup, max(1, iterations // 2))) if v.fit is not None else None
+            speed = replace(v.speed, iterations=min(v.speed.iterations, iterations), fit_steps=min(v.speed.fit_steps, iterations),
+                            fit_points=min(v.speed.fit_points, 20_000), test_points=min(v.speed.test_points, 10_000)) if v.speed is not None else None
+            return replace(v, iterations=iterations, fit=fit, speed=speed)
+
+        return replace(self, levels={k: cut(v) for k, v in self.levels.items()})
