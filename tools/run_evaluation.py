@@ -19,7 +19,8 @@ timestamps), ``checkpoints/`` and, after ``nicepipe mesh`` / ``cull`` / ``baseli
   poses onto the run's (:func:`reference_to_run_transform`), recorded as ``reference_to_run``.
 
 Outputs (:func:`eval_dir_name`): ``<run>/eval/`` for the SLAM mesh against ground truth,
-``<run>/eval_tsdf_<label>/`` for a TSDF baseline, a ``_<method>`` suffix against a reference; each
+``<run>/eval_tsdf_<label>/`` for a TSDF baseline, a ``_<method>`` suffix against a reference and
+a ``_co_slam`` suffix under that culling protocol (so evaluating both protocols keeps both); each
 with ``metrics.json``, ``trajectory.png``, ``ate_per_frame.png``, ``mesh_views.png`` and
 ``report.md`` (numbers, figures, the run's ``config.yaml``). Both meshes are culled with the
 same cameras before the 3D metrics: the ground truth's at the run's timestamps, or with a
@@ -208,10 +209,12 @@ def normalise_mesh_source(run_dir: Path, mesh_source: str) -> str:
     raise NicepipeError(f"unknown mesh source {mesh_source!r}: slam, tsdf or tsdf-<label> (e.g. tsdf-256)")
 
 
-def eval_dir_name(mesh_source: str = "slam", reference: str | None = None) -> str:
-    """``eval`` (SLAM mesh, ground truth), ``eval_tsdf_<label>``, plus ``_<method>`` against a reference."""
+def eval_dir_name(mesh_source: str = "slam", reference: str | None = None, protocol: str = "nice-slam") -> str:
+    """``eval`` (SLAM mesh, ground truth, the paper's ``nice-slam`` culling), ``eval_tsdf_<label>``,
+    plus ``_<method>`` against a reference and ``_co_slam`` under the ``co-slam`` culling."""
     name = "eval" if mesh_source == "slam" else "eval_" + mesh_source.replace("-", "_", 1)
-    return name if reference is None else f"{name}_{reference}"
+    name = name if reference is None else f"{name}_{reference}"
+    return name if protocol == "nice-slam" else f"{name}_{protocol.replace('-', '_')}"
 
 
 def run_mesh(run_dir: Path, mesh_source: str) -> tuple[Path | None, str]:
@@ -403,7 +406,7 @@ def evaluate_run(
         "folder": str(run.path), "name": run.name, "sequence": str(run.sequence), "dataset": dataset, "scene": scene,
         "frames": len(run.frames), "mesh_source": mesh_source, "mesh": None if mesh is None else str(mesh), "mesh_choice": mesh_note,
     }
-    out = Path(out_dir) if out_dir is not None else run.path / eval_dir_name(mesh_source, reference)
+    out = Path(out_dir) if out_dir is not None else run.path / eval_dir_name(mesh_source, reference, protocol)
     ensure_writable_dir(out)
     written = write_outputs(outcome, out, title=report_title(run, mesh_source, reference))
     write_text_atomic(out / "report.md", run_report(run, outcome, [p.name for p in written if p.suffix == ".png"], mesh_source, reference))

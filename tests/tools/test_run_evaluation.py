@@ -138,9 +138,13 @@ def test_an_exact_run_culled_first_still_scores_zero(own_ws, protocol):
     completion, on this exact run)."""
     run = make_exact(own_ws / "runs" / "base", own_ws)
     cull_run(run, protocol=protocol, max_edge=EDGE)
-    r = evaluate_run(run, FAST, workspace=own_ws, protocol=protocol).result
+    ev = evaluate_run(run, FAST, workspace=own_ws, protocol=protocol)
+    r = ev.result
     assert r["run"]["mesh_choice"] == EXACT_MESH
     assert r["accuracy_cm"] == 0.0 and r["completion_cm"] == 0.0 and r["completion_ratio_pct"] == 100.0
+    # each protocol has its own folder, so evaluating under both keeps both
+    assert ev.out_dir == run / eval_dir_name(protocol=protocol) and (ev.out_dir / "metrics.json").is_file()
+    assert json.loads((ev.out_dir / "metrics.json").read_text())["settings"]["culling"]["protocol"] == protocol
 
 
 def test_files_without_ground_truth_poses_still_cull_and_measure_the_mesh(own_ws, tmp_path):
@@ -306,5 +310,6 @@ def test_mesh_source_names():
     assert tsdf_label(resolution=256) == "256" and tsdf_label(voxel=0.015) == "1.5cm"
     assert eval_dir_name() == "eval" and eval_dir_name("tsdf-256") == "eval_tsdf_256"
     assert eval_dir_name("tsdf-2cm", "colmap") == "eval_tsdf_2cm_colmap" and eval_dir_name("slam", "redwood") == "eval_redwood"
+    assert eval_dir_name(protocol="co-slam") == "eval_co_slam" and eval_dir_name("tsdf-256", "redwood", "co-slam") == "eval_tsdf_256_redwood_co_slam"
     with pytest.raises(NicepipeError, match="unknown mesh source"):
         normalise_mesh_source(".", "marching")
