@@ -122,7 +122,7 @@ class TrackingConfig:
     perturb: bool = True
     """jitter the stratified samples (the reference code does not), one draw per frame like the
     pixels (``resample_pixels``). With the same sample depths for every frame a camera moving along
-    its viewing axis stalls, even with mapping's samples jittered (README, "Status of the SLAM stage")"""
+    its viewing axis stalls, even with mapping's samples jittered (docs/SLAM_LOG.md)"""
     blowup_factor: float = 20.0
     """a final loss above this times the median of recent frames' losses counts as a failure"""
 
@@ -143,13 +143,12 @@ class MappingConfig:
     """iterations for the first frame after a frame loss (``tracking.gap_seconds``), which is then
     always mapped and made a keyframe: the camera may look at space the map has not seen, and the
     frames after it track against that map. None: ``first_iters``; 0: as any other frame.
-    Measured on synthetic Co-Fusion rooms with frames 16-59 dropped (README, "Status of the SLAM
-    stage"): rooms 5 and 11 lost track with 0 (14.8 / 137.9 cm) and not with ``first_iters``
+    Measured on synthetic Co-Fusion rooms with frames 16-59 dropped (docs/SLAM_LOG.md): rooms 5 and 11 lost track with 0 (14.8 / 137.9 cm) and not with ``first_iters``
     (0.63 / 1.73 cm)"""
     perturb: bool = True
     """jitter the stratified samples of every iteration (the reference code does not). With fixed
     sample depths free space is only supervised at those depths, and the map renders short from
-    poses it was not built at (README, "Status of the SLAM stage")"""
+    poses it was not built at (docs/SLAM_LOG.md)"""
     pixels: int = 1000
     """pixels sampled per iteration over the window (M)"""
     window: int = 5
@@ -207,7 +206,7 @@ class MappingConfig:
     """after mapping the last frame, this many more iterations over every keyframe and the last
     frame together, their poses fixed (with ``frustum_selection``, the features inside any of
     their frustums trainable): the per-frame calls leave the field under-fitted, and a mesh is
-    cut from that field (README, "Status of the meshes", session 34). 0: none, as the paper"""
+    cut from that field (docs/MESH_LOG.md, session 34). 0: none, as the paper"""
 
 
 @dataclass(frozen=True)

@@ -182,7 +182,7 @@ def test_camera_moving_toward_the_scene_keeps_track(tmp_path):
     """Seed 7's camera moves mostly along its own viewing axis. With the same sample depths in
     every iteration (``tracking.perturb=false mapping.perturb=false``, the reference code's choice)
     the camera stalls: ATE 11.0 cm here, seed 3 played backwards 17.0 cm; with mapping's samples
-    alone jittered 3.7 cm (README, "Status of the SLAM stage")."""
+    alone jittered 3.7 cm (docs/SLAM_LOG.md)."""
     seq_path = make_sequence(tmp_path, "room", 40, seed=FORWARD_SEED)
     with Sequence(seq_path) as seq:
         poses = seq.poses
