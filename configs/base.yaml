@@ -20,13 +20,13 @@ tracking:
   color_weight: 0.5
   outlier_factor: 10.0
   coarse_prediction: true
-  perturb: true  # the reference code: false; see README, "Status of the SLAM stage"
+  perturb: true  # the reference code: false; see docs/SLAM_LOG.md
 mapping:
   every: 5
   iters: 60
   first_iters: 1500
   first_lr_factor: 5.0
-  perturb: true  # the reference code: false; see README, "Status of the SLAM stage"
+  perturb: true  # the reference code: false; see docs/SLAM_LOG.md
   pixels: 1000
   window: 5
   keyframe_every: 50

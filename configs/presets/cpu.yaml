@@ -5,12 +5,12 @@
 # suits nicepipe's pretrained decoders (see test.yaml).
 # A keyframe every 10 frames, not the paper's 50: on 100-frame synthetic rooms 50 kept the
 # hardest static room on track and tied on the others (also over 300 frames), but was worse in
-# every room with a moving object and on the demo's 30 frames (README, "Status of the SLAM stage", session 30).
+# every room with a moving object and on the demo's 30 frames (docs/SLAM_LOG.md, session 30).
 # After the last frame, 300 iterations over every keyframe (mapping.final_iters): 30 iterations per
 # call leave the field under-fitted, and the mesh is cut from it. Trajectories are unchanged (the
 # poses are held); session 34, synthetic room 1 (cpu preset, 1 thread, co-slam culling,
 # accuracy / completion / ratio / depth L1): 1.99 / 2.84 / 90.5 / 16.5 -> 1.76 / 2.51 / 92.5 / 14.6
-# for 55 s more on a 245 s run (README, "Status of the meshes").
+# for 55 s more on a 245 s run (docs/MESH_LOG.md).
 all:
   tracking: {optimizer: lm, iters: 10, pixels: 200}
   mapping: {iters: 30, first_iters: 300, pixels: 1000, keyframe_every: 10, lr_middle: 0.02, final_iters: 300}

@@ -5,7 +5,7 @@
 # 30 mapping iterations per call, as the cpu preset (15 until session 26): frames tracked against
 # a map built from ground-truth poses (benchmarks/oracle_map.py) end 0.65 instead of 1.04 cm off,
 # and synthetic rooms 0-7 (run seed 0, 1 thread) end at mean ATE 0.63 instead of 1.01 cm (room 0
-# 1.66 instead of 3.59), for about a third more time per run (README, "Status of the SLAM stage").
+# 1.66 instead of 3.59), for about a third more time per run (docs/SLAM_LOG.md).
 all:
   checkpoint_every: 20
   sampling: {n_stratified: 16, n_importance: 8}
