@@ -555,8 +555,8 @@ def pretrain(
         check_resumable(order, config, checkpoint_dir)
     fine_alone = "fine" in order and "middle" not in order
     remake_from = middle_checkpoint_remake_step(checkpoint_dir, out_dir, config) if fine_alone else None
-    if fine_alone and remake_from is None:
-        load_frozen_middle(checkpoint_dir, out_dir, config)  # fail before the slow part if the middle level is missing
+    # fail before the slow part if the middle level is missing; nothing trains it in between, so it is kept for the fine level
+    frozen_middle = load_frozen_middle(checkpoint_dir, out_dir, config, device) if fine_alone and remake_from is None else None
     pool = RoomPool.build(training_room_seeds(config.seed, config.data.pool_rooms), config.data.surface_points, "pretrain rooms")
     held_out = RoomPool.build(held_out_room_seeds(config.validation_rooms, skip=100), config.data.surface_points, "held-out rooms")
     common = {
@@ -581,7 +581,9 @@ def pretrain(
         train_level("middle", config, pool, validation_batch("middle", config, held_out), out_dir, checkpoint_dir,
                     resume=True, device=device, stop_after=steps)
     for level in order:
-        middle = load_frozen_middle(checkpoint_dir, out_dir, config, device) if level == "fine" else None
+        middle = None
+        if level == "fine":
+            middle = frozen_middle if frozen_middle is not None else load_frozen_middle(checkpoint_dir, out_dir, config, device)
         results[level] = train_level(level, config, pool, validation_batch(level, config, held_out), out_dir, checkpoint_dir,
                                      resume=resume, middle=middle, record_common=common, device=device)
     return results
