@@ -33,7 +33,7 @@ mapping:
   lr_coarse: 1.0e-3
   lr_middle: 1.0e-1
   lr_middle_refine: null  # the reference code: 5.0e-3 after the mid stage; see README, "Configuration and presets"
-  lr_fine: 5.0e-3
+  lr_fine: 8.0e-2  # the paper's 5.0e-3 in features 16 times larger (pipeline/decoders.py, FINE_FEATURE_UNITS)
   lr_color: 5.0e-3
   lr_color_decoder: 5.0e-3
   lr_pose: 1.0e-3

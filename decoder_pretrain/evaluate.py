@@ -21,9 +21,12 @@ The fixed protocol (issue 3), seeded and the same for every weights folder:
   with the same batches, leaving every other figure unchanged: the mid alone (``iou_mid_alone``,
   ``iou_near_mid_alone`` in the fine entry), what the fine grid adds beyond more mid steps; and mid
   + fine with the fine features at run-time mapping's rate relative to the mid's
-  (``iou_mapping_rate``, ``iou_near_mapping_rate``): the protocol moves the fine features as fast
-  as the mid ones, NICE-SLAM's mapping 20 times slower (``mapping.lr_fine`` 5e-3 beside
-  ``lr_middle`` 0.1).
+  (``iou_mapping_rate``, ``iou_near_mapping_rate``): the protocol moves the fine features at the
+  mid ones' rate, mapping at 0.8 of it (``mapping.lr_fine`` 0.08 beside ``lr_middle`` 0.1, in the
+  fine features' run-time units, ``pipeline.decoders.FINE_FEATURE_UNITS``; in the training units
+  of sessions 5-37 the protocol moved them 20 times as fast as mapping).
+* Decoders are fitted in their run-time units (``load_pretrained``, and the random ones are built
+  in them), as mapping uses them.
 * Baseline: the same with randomly initialised frozen decoders of the same architecture (one set,
   draw 0). ``--baseline-draws K`` fits K random sets in all and reports every draw's figures
   beside the baseline's (``random_draws``); the baseline and the targets stay draw 0's.
@@ -89,7 +92,7 @@ class EvalProtocol:
     """Seeds the points, the batches, the grid initialisation and the random baseline decoders."""
     mapping_fine_ratio: float = field(default_factory=_mapping_fine_ratio)
     """The "mapping rate" reference fit moves the fine features at ``lr`` times this: mapping's
-    ``lr_fine / lr_middle`` (run-config defaults, 5e-3 / 0.1). It changes no protocol figure."""
+    ``lr_fine / lr_middle`` (run-config defaults, 0.08 / 0.1). It changes no protocol figure."""
 
     def __post_init__(self) -> None:
         if not 0 < self.short_iters < self.standard_iters:  # equal budgets would record one of the two

@@ -71,6 +71,7 @@ from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import (
     OCCUPANCY_LEVELS,
     OCCUPANCY_SCALE,
+    TRAINING_FEATURE_UNITS,
     DecoderArchitecture,
     OccupancyDecoder,
     load_decoder,
@@ -138,8 +139,10 @@ def build_models(level: str, config: TrainConfig) -> tuple[PointCloudEncoder, Oc
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(key)
         encoder = PointCloudEncoder(config.encoder)
+    # in training units: weight files record them, and loading converts to the run-time ones
     decoder = OccupancyDecoder(level, DecoderArchitecture(feature_dim=config.encoder.out_features),
-                               torch.Generator().manual_seed(key + 1), projection_init="xavier")
+                               torch.Generator().manual_seed(key + 1), projection_init="xavier",
+                               fine_units=TRAINING_FEATURE_UNITS)
     return encoder, decoder
 
 

@@ -164,7 +164,9 @@ class MappingConfig:
     stage. The reference code's stage table gives the mid grid 0.1 in its own stage and 5e-3
     after it, as the fine grid (``mapping.stage`` in its ``configs/nice_slam.yaml``); measured
     here it mapped no better (README, "Configuration and presets")"""
-    lr_fine: float = 5e-3
+    lr_fine: float = 8e-2
+    """the fine grid's rate in the run-time units of its features (``pipeline.decoders.FINE_FEATURE_UNITS``,
+    16): the paper's 5e-3 in the units pretraining fits them in, the same mapping to the bit"""
     lr_color: float = 5e-3
     lr_color_decoder: float = 5e-3
     lr_pose: float = 1e-3

@@ -15,6 +15,9 @@ Decoder outputs are logits; occupancy = sigmoid(OCCUPANCY_SCALE * logit) (refere
 The three occupancy decoders are pretrained (``nicepipe pretrain``) and shipped as package data
 (``nicepipe.decoders``: ``coarse.pt``, ``middle.pt``, ``fine.pt``). Loading is strict: the file's
 level and architecture must match the code's, or a :class:`NicepipeError` names the file.
+
+The fine decoder reads the fine feature in :data:`FINE_FEATURE_UNITS` (``OccupancyDecoder.fine_units``);
+weight files record the units they hold and loading converts them.
 """
 
 from __future__ import annotations
@@ -42,6 +45,21 @@ OCCUPANCY_SCALE = 10.0
 OCCUPANCY_LEVELS = ("coarse", "middle", "fine")
 FILE_FORMAT = "nicepipe.decoder"
 FILE_VERSION = 1
+FINE_FEATURE_UNITS = 16
+"""The units of the fine grid's features at run time, against the units pretraining fits them in (1).
+
+Every fine decoder reads the fine feature through linear layers only, so a decoder whose fine
+columns are divided by u reads features u times larger as the same field; with u a power of two
+the floats are the same too, and Adam moves features u times larger by u times the rate, with its
+eps divided by u (``pipeline.mapping``), so mapping is the same to the bit (tested). Units are
+a gauge of the feature, not a property of the map: pretraining fits the fine grid at the mid grid's
+rate (0.1), mapping at 1/20 of it (PAPER.md: 5e-3 against 1e-1), and ``decoders eval``, which fits
+every grid at 0.1, measured the fine level at 20 times the rate mapping uses it at. In units of
+16 (the power of two nearest 20) mapping's fine rate is 0.08 (``mapping.lr_fine``), 0.8 of the mid
+grid's, and ``decoders eval`` fits the fine grid 1.25 times as fast as mapping does (README,
+"Status of the decoder prior"; session 38)."""
+TRAINING_FEATURE_UNITS = 1
+"""The units pretraining trains the fine decoder in, and the units of a weight file that records none."""
 PROJECTION_INITS = ("reference", "xavier")
 """How the point decoders' per-layer feature projections start: ``"reference"``, PyTorch's
 ``nn.Linear`` initialisation as the reference code's ``fc_c`` (every decoder built at run time and
@@ -83,6 +101,17 @@ class DecoderArchitecture:
         """A short hash of level + architecture, stored in weight files."""
         text = json.dumps({"level": level, **self.as_dict()}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _power_of_two_ratio(units: int, to: int) -> float:
+    """``units / to``, refused unless both are positive integers and the ratio a power of two (exact)."""
+    for u in (units, to):
+        if isinstance(u, bool) or not isinstance(u, int) or u <= 0:
+            raise NicepipeError(f"fine feature units must be positive integers, got {u!r}")
+    ratio = units / to
+    if math.frexp(ratio)[0] != 0.5:
+        raise NicepipeError(f"fine feature units {units} and {to} are not a power of two apart, so converting would round")
+    return ratio
 
 
 def _init_linear(layer: nn.Linear, gain: float, generator: torch.Generator | None) -> None:
@@ -291,8 +320,11 @@ class OccupancyDecoder(nn.Module):
     """One of f⁰ (``"coarse"``), f¹ (``"middle"``), f² (``"fine"``, residual); returns logits (N,)."""
 
     def __init__(self, level: str, arch: DecoderArchitecture | None = None, generator: torch.Generator | None = None,
-                 projection_init: str = "reference") -> None:
-        """``projection_init``: how the per-layer feature projections start (see :data:`PROJECTION_INITS`)."""
+                 projection_init: str = "reference", fine_units: int = FINE_FEATURE_UNITS) -> None:
+        """``projection_init``: how the per-layer feature projections start (see :data:`PROJECTION_INITS`).
+        ``fine_units``: the units of the fine feature the decoder reads (fine level only): the
+        weights are drawn in training units and converted, so a random decoder is the same field
+        in any units (:data:`FINE_FEATURE_UNITS`)."""
         super().__init__()
         if level not in OCCUPANCY_LEVELS:
             raise NicepipeError(f"unknown decoder level {level!r}; expected one of {OCCUPANCY_LEVELS}")
@@ -305,6 +337,23 @@ class OccupancyDecoder(nn.Module):
             self.net: nn.Module = _FeatureOnlyMLP(self.arch, c_dim, 1, generator)
         else:
             self.net = _PointFeatureMLP(self.arch, c_dim, 1, generator, projection_init)
+        self.fine_units = TRAINING_FEATURE_UNITS
+        if level == "fine":
+            self.to_fine_units(fine_units)
+
+    @torch.no_grad()
+    def to_fine_units(self, units: int) -> "OccupancyDecoder":
+        """Convert a fine decoder in place to read fine features in ``units`` (the same field,
+        bit for bit, for features scaled by ``units / self.fine_units``; a power of two)."""
+        if self.level != "fine":
+            raise NicepipeError(f"only the fine decoder has fine feature units, not the {self.level!r} one")
+        ratio = _power_of_two_ratio(self.fine_units, units)
+        if ratio != 1.0:
+            fine_columns = slice(self.arch.feature_dim, None)  # the input is [mid, fine]
+            for layer in self.net.feature_layers:
+                layer.weight[:, fine_columns] *= ratio
+        self.fine_units = units
+        return self
 
     @property
     def embedding(self) -> GaussianFourierEmbedding | None:
@@ -367,6 +416,7 @@ def save_decoder(path: Path | str, decoder: OccupancyDecoder, metadata: dict[str
         "level": decoder.level,
         "architecture": decoder.arch.as_dict(),
         "digest": decoder.arch.digest(decoder.level),
+        **({"fine_units": decoder.fine_units} if decoder.level == "fine" else {}),
         "metadata": metadata,
         "state_dict": {k: v.detach().cpu().clone() for k, v in decoder.state_dict().items()},
     }
@@ -395,10 +445,13 @@ def read_decoder_metadata(path: Path | str) -> dict[str, Any]:
     return dict(_read_payload(Path(path)).get("metadata", {}))
 
 
-def load_decoder(path: Path | str, level: str, arch: DecoderArchitecture | None = None) -> OccupancyDecoder:
+def load_decoder(path: Path | str, level: str, arch: DecoderArchitecture | None = None,
+                 fine_units: int = FINE_FEATURE_UNITS) -> OccupancyDecoder:
     """Load the ``level`` decoder from ``path``, refusing a file of another level or architecture.
 
     ``arch`` is the architecture the caller expects (default: :class:`DecoderArchitecture()`).
+    A fine decoder is converted from the units its file records (none: the training units) to
+    ``fine_units``.
     """
     path = Path(path)
     arch = arch or DecoderArchitecture()
@@ -407,7 +460,12 @@ def load_decoder(path: Path | str, level: str, arch: DecoderArchitecture | None 
         raise NicepipeError(f"decoder weights {path} hold the {payload.get('level')!r} decoder, expected {level!r}")
     if payload.get("architecture") != arch.as_dict() or payload.get("digest") != arch.digest(level):
         raise NicepipeError(f"decoder weights {path} have architecture {payload.get('architecture')}, expected {arch.as_dict()}")
-    decoder = OccupancyDecoder(level, arch)
+    file_units = payload.get("fine_units", TRAINING_FEATURE_UNITS) if level == "fine" else TRAINING_FEATURE_UNITS
+    try:
+        _power_of_two_ratio(file_units, fine_units)
+    except NicepipeError as exc:
+        raise NicepipeError(f"decoder weights {path}: {exc}") from None
+    decoder = OccupancyDecoder(level, arch, fine_units=file_units)
     state = payload.get("state_dict")
     expected = decoder.state_dict()
     if not isinstance(state, dict) or set(state) != set(expected):
@@ -418,7 +476,7 @@ def load_decoder(path: Path | str, level: str, arch: DecoderArchitecture | None 
         if not torch.isfinite(value).all():
             raise NicepipeError(f"decoder weights {path}: parameter {key} has non-finite values")
     decoder.load_state_dict(state)
-    return decoder
+    return decoder.to_fine_units(fine_units) if level == "fine" else decoder
 
 
 def default_weights_dir() -> Path:

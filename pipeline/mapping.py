@@ -26,6 +26,7 @@ from torch import Tensor
 from nicepipe.pipeline import losses, poses
 from nicepipe.pipeline.camera import Camera, concat_rays, pixels_seen
 from nicepipe.pipeline.config import MappingConfig
+from nicepipe.pipeline.decoders import FINE_FEATURE_UNITS
 from nicepipe.pipeline.free_space import moving_pixels
 from nicepipe.pipeline.grids import FeatureGrid
 from nicepipe.pipeline.pixels import FrameTensors, frame_rays, sample_pixels
@@ -56,6 +57,9 @@ def frustum_mask(grid: FeatureGrid, camera: Camera, c2w: np.ndarray, depth: Tens
     z, inside, d = pixels_seen(camera, verts, pose, depth)
     return inside & (d > 0) & (z <= d + margin)
 
+
+ADAM_EPS = 1e-8
+"""torch's default, for every group but the fine grid's (divided by its feature units: ``map_window``)."""
 
 # the parameter groups each stage optimises (PAPER.md "Mapping"; the coarse grid in every stage)
 STAGE_GROUPS = {
@@ -126,8 +130,12 @@ def map_window(
         pose_params[idx] = (
             poses.matrix_to_quaternion_translation_torch(torch.as_tensor(window_poses[idx])).to(torch.float32).to(device).requires_grad_(True)
         )
-    # every rate is set per iteration by stage_learning_rate
-    param_list = [{"params": groups[name], "lr": 0.0, "name": name} for name in ("coarse", "middle", "fine", "color", "color_decoder")]
+    # every rate is set per iteration by stage_learning_rate; the fine group's rate and eps follow
+    # the units of the fine features (FINE_FEATURE_UNITS), so the map is the same in any units
+    units = scene.fine_decoder.fine_units
+    rate_scale = {"fine": units / FINE_FEATURE_UNITS}
+    param_list = [{"params": groups[name], "lr": 0.0, "name": name, "eps": ADAM_EPS / units if name == "fine" else ADAM_EPS}
+                  for name in ("coarse", "middle", "fine", "color", "color_decoder")]
     if pose_params:
         param_list.append({"params": list(pose_params.values()), "lr": 0.0, "name": "poses"})
     optimizer = torch.optim.Adam(param_list)
@@ -151,7 +159,7 @@ def map_window(
     for it in range(iters):
         stage = stage_of(it, iters, config)
         for group in optimizer.param_groups:
-            group["lr"] = stage_learning_rate(group["name"], stage, config, lr_factor)
+            group["lr"] = stage_learning_rate(group["name"], stage, config, lr_factor) * rate_scale.get(group["name"], 1.0)
         ray_parts = []
         for frame in window:
             if frame.index in pose_params and stage == "color":

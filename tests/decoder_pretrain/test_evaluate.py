@@ -134,7 +134,7 @@ def test_mapping_rate_reference_at_the_protocol_rate_is_the_fine_stage(tmp_path)
     folder = _save(random_decoders(77), tmp_path)
     same = evaluate_decoders(folder, replace(TINY, mapping_fine_ratio=1.0))
     slow = evaluate_decoders(folder, TINY)
-    assert TINY.mapping_fine_ratio == pytest.approx(0.05)  # run config: lr_fine 5e-3 beside lr_middle 0.1
+    assert TINY.mapping_fine_ratio == pytest.approx(0.8)  # run config: lr_fine 0.08 beside lr_middle 0.1 (run-time fine units)
     f, g = same["levels"]["fine"], slow["levels"]["fine"]
     assert f["iou_mapping_rate"] == f["iou"] and f["iou_near_mapping_rate"] == f["iou_near"]
     assert (g["iou_mapping_rate"], g["iou_near_mapping_rate"]) != (g["iou"], g["iou_near"])
@@ -142,7 +142,7 @@ def test_mapping_rate_reference_at_the_protocol_rate_is_the_fine_stage(tmp_path)
     for level in ("coarse", "middle", "fine"):
         a, b = same["levels"][level], slow["levels"][level]
         assert {k: v for k, v in a.items() if k not in rate_keys} == {k: v for k, v in b.items() if k not in rate_keys}
-    assert "mapping's rate (x0.05)" in format_report(slow)
+    assert "mapping's rate (x0.8)" in format_report(slow)
 
 
 def test_other_decoders_give_other_numbers_and_fitting_improves(tmp_path):

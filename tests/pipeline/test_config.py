@@ -12,7 +12,7 @@ def test_paper_defaults_follow_the_paper():
     cfg = load_run_config("replica", "room0", preset="paper")
     assert cfg.tracking.iters == 10 and cfg.tracking.pixels == 200 and cfg.tracking.lr == 1e-3
     assert cfg.mapping.pixels == 1000 and cfg.mapping.window == 5 and cfg.mapping.every == 5
-    assert cfg.mapping.lr_middle == 0.1 and cfg.mapping.lr_fine == 5e-3 and cfg.mapping.color_weight == 0.2
+    assert cfg.mapping.lr_middle == 0.1 and cfg.mapping.lr_fine == 8e-2 and cfg.mapping.color_weight == 0.2
     assert cfg.scene.middle_voxel == 0.32 and cfg.scene.fine_voxel == 0.16
     tum = load_run_config("tum", "fr1_desk", preset="paper")
     assert tum.scene.middle_voxel == 0.16 and tum.scene.fine_voxel == 0.08
@@ -130,7 +130,7 @@ def test_stage_learning_rates_follow_the_stage_table():
     assert stage_learning_rate("middle", "middle", paper) == 0.1
     assert stage_learning_rate("middle", "fine", paper) == stage_learning_rate("middle", "color", paper) == 5e-3  # the reference's table
     assert stage_learning_rate("middle", "fine", kept) == 0.1  # null (the default): lr_middle in every stage
-    assert stage_learning_rate("fine", "middle", paper) == 0.0 and stage_learning_rate("fine", "fine", paper, 5.0) == 5 * 5e-3
+    assert stage_learning_rate("fine", "middle", paper) == 0.0 and stage_learning_rate("fine", "fine", paper, 5.0) == 5 * 8e-2
     assert stage_learning_rate("poses", "fine", paper) == 0.0 and stage_learning_rate("poses", "color", paper, 5.0) == 1e-3
 
 

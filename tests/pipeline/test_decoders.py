@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.decoders import (
     OCCUPANCY_SCALE,
+    TRAINING_FEATURE_UNITS,
     ColorDecoder,
     DecoderArchitecture,
     GaussianFourierEmbedding,
@@ -94,9 +95,10 @@ def test_initialisation_is_deterministic_for_a_seed():
 def test_initialisation_follows_the_reference_layers():
     """Hidden and output layers are the reference's DenseLayer (Xavier-uniform, zero bias); the
     per-layer feature projections are its plain nn.Linear (U(+-1/sqrt(fan_in)) weights and bias):
-    their scale is what the random baseline of `decoders eval` fits with."""
+    their scale is what the random baseline of `decoders eval` fits with (in training units: the
+    fine decoder is then converted to its run-time units, test_fine_units_*)."""
     for level, c_dim in (("middle", 32), ("fine", 64)):
-        net = OccupancyDecoder(level, generator=_gen(3)).net
+        net = OccupancyDecoder(level, generator=_gen(3), fine_units=TRAINING_FEATURE_UNITS).net
         bound = 1 / math.sqrt(c_dim)
         w = torch.cat([layer.weight.detach().flatten() for layer in net.feature_layers])
         b = torch.cat([layer.bias.detach() for layer in net.feature_layers])
