@@ -333,6 +333,7 @@ def evaluate_decoders(weights_dir: Path | str | None = None, protocol: EvalProto
         "weights": str(folder) if folder is not None else "shipped",
         "rooms": held_out_room_seeds(p.rooms),
         "protocol": asdict(p),
+        "fine_units": pretrained["fine"].fine_units,  # the gauge the fine figures are measured in (FINE_FEATURE_UNITS)
         "targets": check_targets(levels, max(z["zero_residual_max"] for z in zero)),
         "machine": machine(),
     }
@@ -371,6 +372,8 @@ def format_report(result: dict[str, Any]) -> str:
     lines.append(f"fine stage vs the mid alone for as many steps: iou {f['iou']:.4f} vs {f['iou_mid_alone']:.4f}, "
                  f"near {f['iou_near']:.4f} vs {f['iou_near_mid_alone']:.4f} (random: {f['iou_random']:.4f} vs "
                  f"{f['iou_mid_alone_random']:.4f}, {f['iou_near_random']:.4f} vs {f['iou_near_mid_alone_random']:.4f})")
+    if "fine_units" in result:
+        lines.append(f"fine features in units of {result['fine_units']} (1: the units pretraining fits them in)")
     lines.append(f"fine stage with the fine features at mapping's rate (x{result['protocol']['mapping_fine_ratio']:g}): "
                  f"iou {f['iou_mapping_rate']:.4f}, near {f['iou_near_mapping_rate']:.4f} (random: "
                  f"{f['iou_mapping_rate_random']:.4f}, {f['iou_near_mapping_rate_random']:.4f})")

@@ -21,7 +21,7 @@ from nicepipe.decoder_pretrain.evaluate import (
     random_decoders,
 )
 from nicepipe.errors import NicepipeError
-from nicepipe.pipeline.decoders import default_weights_dir, load_pretrained, save_decoder
+from nicepipe.pipeline.decoders import FINE_FEATURE_UNITS, default_weights_dir, load_pretrained, save_decoder
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -71,6 +71,8 @@ def test_baseline_decoders_as_weights_give_the_baseline_numbers(tmp_path):
     assert res["targets"]["zero_residual<1e-3"] is False
     assert res["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert f"computed on: {res['machine']['cpu']}" in format_report(res)
+    # the saved random set is read back in the run-time units the baseline is built in
+    assert res["fine_units"] == FINE_FEATURE_UNITS and f"units of {FINE_FEATURE_UNITS}" in format_report(res)
     json.dumps(res)
 
 
