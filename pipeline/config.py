@@ -162,7 +162,7 @@ class MappingConfig:
     lr_middle_refine: float | None = None
     """the mid grid's learning rate in the fine and colour stages; None: ``lr_middle`` in every
     stage. The reference code's stage table gives the mid grid 0.1 in its own stage and 5e-3
-    after it, as the fine grid (``mapping.stage`` in its ``configs/nice_slam.yaml``); measured
+    after it, as its fine grid (``mapping.stage`` in its ``configs/nice_slam.yaml``); measured
     here it mapped no better (README, "Configuration and presets")"""
     lr_fine: float = 8e-2
     """the fine grid's rate in the run-time units of its features (``pipeline.decoders.FINE_FEATURE_UNITS``,
