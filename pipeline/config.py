@@ -171,6 +171,9 @@ class MappingConfig:
     lr_imap: float = 1e-3
     """``model: imap``: Adam's rate for the whole MLP, embedding included (iMAP's 1e-3), in every
     iteration and not scaled by ``first_lr_factor`` (docs/configuration.md, "iMAP*")"""
+    free_space_weight: float = 5e-4
+    """``imap.render: density``: weight of the free-space term, Σ |σ| over each ray's samples in
+    front of 0.85 x its depth (NICE-SLAM's reference iMAP*: 0.0005); 0 leaves it out"""
     ba_after_keyframes: int = 0
     """bundle adjustment only once more than this many keyframes exist (the reference code: 4;
     0: from the first mapping call after the first frame). Synthetic rooms 0-7, static and with
@@ -275,6 +278,7 @@ _LOWER_BOUNDS: dict[str, tuple[float, str]] = {
     "mapping.lr_pose": (0, ">="), "mapping.ba_after_keyframes": (0, ">="), "mapping.middle_ratio": (0, ">="),
     "mapping.color_weight": (0, ">="), "mapping.frustum_depth_margin": (0, ">="), "mapping.moving_margin": (0, ">="),
     "mapping.moving_keyframes": (0, ">="), "mapping.final_iters": (0, ">="), "mapping.lr_imap": (0, ">="),
+    "mapping.free_space_weight": (0, ">="),
 }
 
 

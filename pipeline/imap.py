@@ -6,14 +6,16 @@ sin(p B), B ~ N(0, 25²) of 93 features (optimised with the network), 4 hidden R
 256 with the embedding concatenated again after the second, an occupancy head and a colour head.
 The head's output x is read as occupancy o = sigmoid(x) and rendered as NICE renders its own, so
 tracking, mapping, losses and meshing are the same code for both and only the representation
-differs; iMAP itself renders a volume density (docs/configuration.md, "iMAP*"). Nothing is
-pretrained. The model has no grids: the mid grid's lattice it keeps is geometry only, for the
-observed space (``observed.ObservedSpace``) that mapping marks and meshing reads.
+differs; or, with ``render: density``, as iMAP's volume density σ = relu(x), each sample's
+occupancy following from its spacing (docs/configuration.md, "iMAP*"). Nothing is pretrained.
+The model has no grids: the mid grid's lattice it keeps is geometry only, for the observed space
+(``observed.ObservedSpace``) that mapping marks and meshing reads.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -39,12 +41,22 @@ class ImapConfig:
     embedding_skip: int | None = 2
     """The embedding is concatenated again to the output of this hidden layer (iMAP: the second);
     None: no skip, as NICE-SLAM's reference iMAP* network (``skips=[]``)."""
+    render: Literal["occupancy", "density"] = "occupancy"
+    """``occupancy``: o = sigmoid(x), rendered as NICE's occupancies; ``density``: σ = relu(x), the
+    sample occupancy 1 − exp(−σ δ) from the spacing δ of the ray's samples (iMAP, Sec. 3.2), with
+    mapping's free-space term (``mapping.free_space_weight``)"""
+    density_step: float = 0.05
+    """``render: density``: the spacing δ (m) at which meshing and the mesh level read σ as an
+    occupancy 1 − exp(−σ δ); the automatic level follows any monotone reading, so δ only moves the
+    numbers, not the surface, unless the level is clipped"""
 
     def __post_init__(self) -> None:
         for name in ("hidden_size", "hidden_layers", "fourier_features"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise NicepipeError(f"imap.{name} must be a positive integer, got {value!r}")
+        if not self.density_step > 0:
+            raise NicepipeError(f"imap.density_step must be positive, got {self.density_step!r}")
         if not self.fourier_scale > 0:
             raise NicepipeError(f"imap.fourier_scale must be positive, got {self.fourier_scale!r}")
         skip = self.embedding_skip
@@ -109,9 +121,9 @@ class ImapModel(nn.Module):
         return h
 
     def query(self, points: Tensor, stage: str, with_coarse: bool = False) -> QueryResult:
-        """Occupancy o = sigmoid(logit) (and colour for "color") of world ``points`` (M, 3). Every
-        stage reads the one MLP; with no coarse level ``with_coarse`` adds nothing, so rendering adds
-        no coarse depth term and tracking renders the MLP everywhere (iMAP).
+        """Occupancy o = sigmoid(logit), or density relu(logit) (and colour for "color") of world
+        ``points`` (M, 3). Every stage reads the one MLP; with no coarse level ``with_coarse`` adds
+        nothing, so rendering adds no coarse depth term and tracking renders the MLP everywhere.
 
         Not NICE's sigmoid(10 x): the fresh MLP's output is about 1 over the whole bound, which
         that reads as solid, and a first mapping call can then empty it past the sigmoid's slope."""
@@ -119,11 +131,16 @@ class ImapModel(nn.Module):
             raise ValueError(f"unknown stage {stage!r}; expected one of {STAGES}")
         h = self._hidden(points)
         logit = self.occupancy_head(h).squeeze(-1)
-        occupancy = torch.sigmoid(logit)
+        density = None
+        if self.config.render == "density":
+            density = torch.relu(logit)
+            occupancy = 1.0 - torch.exp(-density * self.config.density_step)
+        else:
+            occupancy = torch.sigmoid(logit)
         if stage == "coarse":
-            return QueryResult(logit, occupancy, None, logit, occupancy)
+            return QueryResult(logit, occupancy, None, logit, occupancy, density=density)
         rgb = torch.sigmoid(self.color_head(h)) if stage == "color" else None
-        return QueryResult(logit, occupancy, rgb)
+        return QueryResult(logit, occupancy, rgb, density=density)
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         """One group, ``mlp``: the embedding's B, the hidden layers and both heads (iMAP

@@ -3,6 +3,8 @@
 * ``depth_l1``: L_g = |D − D̂| over pixels with a depth measurement (mapping, per level).
 * ``depth_var_weighted``: |D − D̂| / sqrt(D̂_var) (tracking's L_g_var, per level).
 * ``color_l1``: L_p = ||I − Î||₁ per pixel, the sum of the three channel errors.
+* ``free_space_density``: Σ |σ_i| over the samples well in front of the measured depth, for a
+  field that renders a volume density (iMAP*'s mapping, as NICE-SLAM's reference iMAP*).
 
 Each term returns per-ray values with ``reduction="none"`` (tracking needs them to drop pixels
 whose loss exceeds 10x the median: dynamic objects), else their mean over the valid rays (the
@@ -58,6 +60,16 @@ def color_l1(pred: Tensor, target: Tensor, mask: Tensor | None = None, reduction
     (``pipeline/pixels.py``), so colour is supervised where depth is (the reference code's
     mapping draws from every pixel)."""
     return _reduce((target - pred).abs().sum(dim=-1), mask, reduction)
+
+
+def free_space_density(
+    density: Tensor, z_vals: Tensor, target: Tensor, fraction: float = 0.85, reduction: Reduction = "mean"
+) -> Tensor:
+    """Per ray, Σ |σ_i| over the samples (N, S) nearer than ``fraction`` x the measured depth
+    ``target`` (N,), over rays with a depth: density where the sensor saw through is penalised."""
+    in_front = z_vals < fraction * target[:, None]
+    per_ray = torch.where(in_front, density.abs(), torch.zeros_like(density)).sum(dim=1)
+    return _reduce(per_ray, depth_mask(target), reduction)
 
 
 def weighted_sum(terms: dict[str, Tensor], weights: dict[str, float]) -> Tensor:

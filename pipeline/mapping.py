@@ -231,7 +231,8 @@ def _sample_depths(
 
 def _window_loss(out: RenderOutput, rays: Rays, stage: str, config: MappingConfig) -> Tensor:
     """One iteration's mapping loss (paper Eq. 6-8): L1 depth of the stage's level, the coarse
-    level's own depth term, and the photometric term in the colour stage."""
+    level's own depth term, the photometric term in the colour stage, and for a density field
+    (iMAP*) the free-space term."""
     terms = {"depth": losses.depth_l1(out.depth, rays.depth)}
     weights = {"depth": 1.0}
     if config.optimise_coarse and out.depth_coarse is not None:
@@ -240,6 +241,9 @@ def _window_loss(out: RenderOutput, rays: Rays, stage: str, config: MappingConfi
     if stage == "color" and out.color is not None:
         terms["color"] = losses.color_l1(out.color, rays.rgb)
         weights["color"] = config.color_weight
+    if out.density is not None and config.free_space_weight > 0:
+        terms["free_space"] = losses.free_space_density(out.density, out.z_vals, rays.depth)
+        weights["free_space"] = config.free_space_weight
     return losses.weighted_sum(terms, weights)
 
 

@@ -7,6 +7,10 @@ D̂_var = Σ w_i (D̂ − d_i)². Weights are not normalised (as in the paper an
 ray through empty space renders depth 0; by default points outside the scene bound count as
 occupied (reference code: logit 100 there), so such a ray ends where it leaves the bound.
 
+A field may give a volume density σ_i instead (iMAP*, ``imap.render: density``): each sample's
+occupancy is then o_i = 1 − exp(−σ_i δ_i) with δ_i the distance to the next sample (iMAP Sec. 3.2),
+and the same weights follow.
+
 The renderer takes any field — a callable from points (M, 3) to a
 :class:`~nicepipe.pipeline.scene.QueryResult` — so tests can render analytic scenes;
 :func:`render_rays` wraps a :class:`~nicepipe.pipeline.scene.SceneModel`.
@@ -42,6 +46,7 @@ class RenderOutput:
     depth_coarse: Tensor | None = None  # (N,)
     var_coarse: Tensor | None = None  # (N,)
     weights_coarse: Tensor | None = None  # (N, S)
+    density: Tensor | None = None  # (N, S) the field's volume density, when it renders one
 
 
 @dataclass
@@ -62,6 +67,15 @@ def termination_weights(occupancy: Tensor, eps: float = 1e-10) -> Tensor:
     ones = torch.ones_like(occupancy[:, :1])
     transmittance = torch.cumprod(torch.cat([ones, 1.0 - occupancy + eps], dim=1), dim=1)[:, :-1]
     return occupancy * transmittance
+
+
+def occupancy_from_density(density: Tensor, z_vals: Tensor, ray_lengths: Tensor) -> Tensor:
+    """o_i = 1 − exp(−σ_i δ_i) for densities (N, S) at sorted depths ``z_vals`` (N, S): δ_i is the
+    metric distance to the next sample (depth step times the ray direction's length (N,)); the
+    last sample's δ is 1e10, so a ray absorbed nowhere else ends there (as NeRF's renderer)."""
+    steps = z_vals[:, 1:] - z_vals[:, :-1]
+    steps = torch.cat([steps, torch.full_like(z_vals[:, :1], 1e10)], dim=1) * ray_lengths[:, None]
+    return 1.0 - torch.exp(-density * steps)
 
 
 def composite(weights: Tensor, z_vals: Tensor, colors: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -96,10 +110,15 @@ def _render_chunk(field: Field, rays: Rays, z_vals: Tensor, occupied_outside: Te
             occ = torch.where(beyond, torch.ones_like(occ), torch.where(before, torch.zeros_like(occ), occ))
         return termination_weights(occ.reshape(n, s))
 
-    w = weights_of(q.occupancy)
+    density = None if q.density is None else q.density.reshape(n, s)
+    if density is None:
+        occupancy = q.occupancy
+    else:
+        occupancy = occupancy_from_density(density, z_vals, rays.directions.norm(dim=-1)).reshape(-1)
+    w = weights_of(occupancy)
     colors = None if q.rgb is None else q.rgb.reshape(n, s, 3)
     depth, var, color = composite(w, z_vals, colors)
-    out = RenderOutput(z_vals, depth, var, w, color)
+    out = RenderOutput(z_vals, depth, var, w, color, density=density)
     if q.coarse_occupancy is not None:
         wc = w if q.coarse_occupancy is q.occupancy else weights_of(q.coarse_occupancy)
         out.depth_coarse, out.var_coarse, _ = composite(wc, z_vals)

@@ -118,6 +118,9 @@ class QueryResult:
     rgb: Tensor | None = None  # (M, 3) in [0, 1], stage "color" only
     coarse_logit: Tensor | None = None  # (M,)
     coarse_occupancy: Tensor | None = None  # (M,)
+    density: Tensor | None = None  # (M,) volume density >= 0 (iMAP*'s density rendering): the renderer
+    # turns it into each sample's occupancy from the spacing of the samples, ``occupancy`` is then
+    # for readers without samples (meshing)
 
 
 class SceneRepresentation(Protocol):

@@ -9,6 +9,7 @@ The runs use a 32-wide MLP on 6 frames of 80x60 so that the file stays well unde
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ import torch
 from click.testing import CliRunner
 
 from nicepipe.cli import cli
+from nicepipe.camera import Rays
 from nicepipe.datasets.ingest import ingest
 from nicepipe.datasets.layout_writers import synthesize
 from nicepipe.datasets.store import Sequence
@@ -25,9 +27,10 @@ from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.config import load_run_config
 from nicepipe.pipeline.frame_log import FrameRecord
 from nicepipe.pipeline.imap import ImapConfig, ImapModel
-from nicepipe.pipeline.mapping import Mapper, stage_learning_rate, stage_of
+from nicepipe.pipeline.mapping import Mapper, _window_loss, stage_learning_rate, stage_of
 from nicepipe.pipeline.pixels import RunFrames
 from nicepipe.pipeline.reconstruct import reconstruct
+from nicepipe.pipeline.render import RenderOutput
 from nicepipe.pipeline.run_folder import load_run
 from nicepipe.pipeline.scene import SceneConfig
 
@@ -76,6 +79,15 @@ def test_mlp_shapes_embedding_and_parameter_groups():
     plain = ImapModel(BOUND, ImapConfig(embedding_skip=None, hidden_layers=3), SceneConfig(), None)
     assert [layer.in_features for layer in plain.layers] == [93, 256, 256]
 
+    # density rendering: the same network, its output read as sigma = relu(x); meshing's occupancy
+    # is sigma at imap.density_step
+    dense = ImapModel(BOUND, ImapConfig(render="density", density_step=0.1), SceneConfig(), None)
+    dense.load_state_dict(model.state_dict())
+    d = dense.query(points, "color")
+    assert torch.equal(d.logit, q.logit) and torch.equal(d.density, torch.relu(q.logit)) and q.density is None
+    assert torch.allclose(d.occupancy, 1 - torch.exp(-0.1 * torch.relu(q.logit)))
+    assert dense.query(points, "coarse").density is not None
+
 
 def test_config_selects_the_model_and_names_bad_values():
     cfg = load_run_config("replica", "room", preset="test", overrides=["model=imap"])
@@ -86,16 +98,20 @@ def test_config_selects_the_model_and_names_bad_values():
         ("imap.embedding_skip=4", "imap.embedding_skip must be null or 1..3"),
         ("imap.hidden_size=0", "imap.hidden_size must be a positive integer, got 0"),
         ("mapping.lr_imap=-1", "mapping.lr_imap must be >= 0, got -1"),
+        ("imap.render=sdf", "imap.render: expected one of 'occupancy', 'density', got 'sdf'"),
+        ("imap.density_step=0", "imap.density_step must be positive, got 0"),
+        ("mapping.free_space_weight=-1", "mapping.free_space_weight must be >= 0, got -1"),
     ]:
         with pytest.raises(NicepipeError) as err:
             load_run_config("replica", "room", preset="test", overrides=[override])
         assert words in str(err.value) and "\n" not in str(err.value)
 
 
-def test_mapping_has_one_stage_updates_the_whole_mlp_and_marks_the_observed_space(room):
+@pytest.mark.parametrize("render", ["occupancy", "density"])
+def test_mapping_has_one_stage_updates_the_whole_mlp_and_marks_the_observed_space(room, render):
     seq_path, _ = room
     seq = Sequence(seq_path)
-    cfg = load_run_config("replica", "room", preset="test", overrides=TINY)
+    cfg = load_run_config("replica", "room", preset="test", overrides=TINY + [f"imap.render={render}"])
     # every iteration is the colour stage, at iMAP's rate for the MLP (unscaled on the first frame)
     assert {stage_of(it, 10, cfg.mapping, coarse_to_fine=False) for it in range(10)} == {"color"}
     assert stage_learning_rate("mlp", "color", cfg.mapping, lr_factor=5.0) == cfg.mapping.lr_imap
@@ -113,6 +129,17 @@ def test_mapping_has_one_stage_updates_the_whole_mlp_and_marks_the_observed_spac
     assert rec.mapped and 0 < mapper.observed.fraction < 1
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed == {k for k in before if k != "bound" and not k.startswith("observed_grid.")}, sorted(set(before) - changed)
+    assert np.isfinite(rec.map_loss)
+
+
+def test_a_density_render_adds_the_free_space_term_to_the_mapping_loss():
+    cfg = load_run_config("replica", "room", preset="test", overrides=["model=imap", "imap.render=density"]).mapping
+    z = torch.tensor([[0.5, 1.0, 1.5, 2.0]])
+    out = RenderOutput(z, torch.tensor([2.0]), torch.tensor([0.0]), torch.zeros(1, 4), density=torch.tensor([[1.0, 2.0, 0.0, 5.0]]))
+    rays = Rays(torch.zeros(1, 3), torch.tensor([[0.0, 0.0, 1.0]]), torch.zeros(1, 2), torch.tensor([2.0]))
+    with_term = float(_window_loss(out, rays, "fine", cfg))  # depth 0 off; samples at 0.5, 1.0, 1.5 < 1.7 m
+    assert with_term == pytest.approx(cfg.free_space_weight * 3.0)
+    assert float(_window_loss(out, rays, "fine", replace(cfg, free_space_weight=0.0))) == 0.0
 
 
 @pytest.fixture(scope="module")

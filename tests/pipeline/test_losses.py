@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from nicepipe.errors import NicepipeError
-from nicepipe.pipeline.losses import color_l1, depth_l1, depth_var_weighted, weighted_sum
+from nicepipe.pipeline.losses import color_l1, depth_l1, depth_var_weighted, free_space_density, weighted_sum
 
 
 def test_depth_l1_ignores_missing_depth():
@@ -45,3 +45,13 @@ def test_weighted_sum_needs_every_weight():
         weighted_sum(terms, {"depth": 1.0})
     with pytest.raises(ValueError, match="reduction"):
         depth_l1(torch.ones(2), torch.ones(2), reduction="max")
+
+
+def test_free_space_density_counts_samples_well_in_front_of_the_depth():
+    z = torch.tensor([[1.0, 1.6, 1.8, 2.0], [1.0, 1.6, 1.8, 2.0], [1.0, 1.6, 1.8, 2.0]])
+    sigma = torch.tensor([[1.0, -2.0, 4.0, 8.0], [1.0, 1.0, 1.0, 1.0], [5.0, 5.0, 5.0, 5.0]])
+    depth = torch.tensor([2.0, 1.5, 0.0])  # 0.85 D: 1.7 and 1.275; the third ray has no depth
+    per_ray = free_space_density(sigma, z, depth, reduction="none")
+    assert per_ray.tolist() == [3.0, 1.0, 0.0]  # |1| + |-2|; 1; nothing for a ray without depth
+    assert float(free_space_density(sigma, z, depth)) == 2.0  # the mean over the two rays with depth
+    assert float(free_space_density(sigma, z, depth, fraction=1.0, reduction="sum")) == 8.0  # 1+2+4, 1

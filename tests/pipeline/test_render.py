@@ -17,6 +17,7 @@ from nicepipe.camera import Camera, Rays, image_rays, rays_from_pixels
 from nicepipe.pipeline.losses import color_l1, depth_l1, depth_var_weighted
 from nicepipe.pipeline.render import (
     composite,
+    occupancy_from_density,
     render_image,
     render_rays,
     render_rays_with_field,
@@ -70,6 +71,38 @@ def test_plane_depth_within_the_surface_band_spacing(sensor_factor):
     assert out.var.max() < 1e-4
     assert torch.allclose(out.weights.sum(1), torch.ones(len(rays)), atol=1e-5)
     assert torch.allclose(out.color, torch.tensor([0.2, 0.4, 0.6]).expand(len(rays), 3), atol=1e-5)
+
+
+def test_density_becomes_occupancy_from_the_metric_sample_spacing():
+    z = torch.tensor([[1.0, 1.5, 2.5, 3.0]])
+    sigma = torch.tensor([[0.4, 2.0, 0.0, 1.0]])
+    # a ray direction of length 2: each depth step is twice as long in metres
+    occ = occupancy_from_density(sigma, z, torch.tensor([2.0]))
+    expected = [1 - math.exp(-0.4 * 1.0), 1 - math.exp(-2.0 * 2.0), 0.0, 1.0]  # the last step is 1e10
+    assert torch.allclose(occ[0], torch.tensor(expected), atol=1e-6)
+
+
+def test_a_density_field_renders_a_plane_at_its_depth():
+    """A wall of high density behind a plane renders as the step occupancy does; colour follows the
+    same weights, and the field's densities come back for the free-space term."""
+    plane = 2.5
+
+    def field(points: torch.Tensor) -> QueryResult:
+        density = torch.where(points[:, 2] >= plane, torch.tensor(1e4), torch.tensor(0.0))
+        occ = 1.0 - torch.exp(-density * 0.05)
+        return QueryResult(density, occ, torch.tensor([0.2, 0.4, 0.6]).expand(points.shape[0], 3), density=density)
+
+    rays = _camera_rays(torch.full((CAMERA.height, CAMERA.width), plane))
+    out = render_rays_with_field(field, rays, BOUND)
+    err = out.depth - plane
+    assert (err >= -1e-5).all() and (err <= BAND_STEP * plane + 1e-5).all()
+    assert torch.allclose(out.weights.sum(1), torch.ones(len(rays)), atol=1e-5)
+    assert out.density.shape == out.z_vals.shape and bool((out.density[out.z_vals < plane] == 0).all())
+    assert torch.allclose(out.color, torch.tensor([0.2, 0.4, 0.6]).expand(len(rays), 3), atol=1e-5)
+    # thin fog: a density of 0.5 / m over the 2.5 m in front absorbs only part of each ray
+    fog = render_rays_with_field(lambda p: QueryResult(p[:, 0] * 0, p[:, 0] * 0, density=torch.full((len(p),), 0.5)),
+                                 _camera_rays(), BOUND, occupied_outside=False)
+    assert bool((fog.weights.sum(1) > 0.5).all()) and float(fog.depth.min()) > 0
 
 
 def _sphere_truth(rays: Rays, centre: torch.Tensor, radius: float) -> torch.Tensor:
