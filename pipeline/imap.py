@@ -45,10 +45,11 @@ class ImapConfig:
     """``occupancy``: o = sigmoid(x), rendered as NICE's occupancies; ``density``: σ = relu(x), the
     sample occupancy 1 − exp(−σ δ) from the spacing δ of the ray's samples (iMAP, Sec. 3.2), with
     mapping's free-space term (``mapping.free_space_weight``)"""
-    density_step: float = 0.05
-    """``render: density``: the spacing δ (m) at which meshing and the mesh level read σ as an
-    occupancy 1 − exp(−σ δ); the automatic level follows any monotone reading, so δ only moves the
-    numbers, not the surface, unless the level is clipped"""
+    density_step: float = 0.16
+    """``render: density``: the spacing δ (m, a fine voxel) at which meshing and the mesh level read
+    σ as an occupancy 1 − exp(−σ δ). The automatic level follows any monotone reading, so δ only
+    moves the surface where the level is clipped to 0.05-0.95: at 0.05 m the median at synthetic
+    room 0's sensor depth (iMAP*, 40 frames, test preset) read 0.04 and was clipped"""
 
     def __post_init__(self) -> None:
         for name in ("hidden_size", "hidden_layers", "fourier_features"):
