@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -73,3 +74,31 @@ def test_scale_refuses_a_short_log(tmp_path, capsys):
     (tmp_path / "log.jsonl").write_text(json.dumps({"track_seconds": 1.0, "map_seconds": 0.0}) + "\n")
     assert scale.main([str(tmp_path)]) == 1
     assert "at least 11" in capsys.readouterr().err
+
+
+def _floor(n: int, height) -> "trimesh.Trimesh":  # noqa: ANN001
+    """A 2 x 2 m floor sampled on an n x n grid, at ``height(x, y)`` metres."""
+    import trimesh
+
+    xs, ys = np.meshgrid(np.linspace(0, 2, n), np.linspace(0, 2, n), indexing="ij")
+    vertices = np.stack([xs, ys, height(xs, ys)], axis=-1).reshape(-1, 3)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def test_flatness_map_measures_a_corrugation_and_its_period(tmp_path, capsys):
+    flatness_map = _load("flatness_map")
+    _floor(2, lambda x, y: 0 * x).export(tmp_path / "gt.ply")
+    _floor(2, lambda x, y: 0 * x + 0.01).export(tmp_path / "shifted.ply")  # flat, 1 cm up: reads 0
+    _floor(161, lambda x, y: 0.01 * np.sin(2 * np.pi * x / 0.32)).export(tmp_path / "wavy.ply")  # at the mid voxel
+    out = tmp_path / "map.png"
+    code = flatness_map.main([str(tmp_path / "gt.ply"), f"flat={tmp_path / 'shifted.ply'}", f"wavy={tmp_path / 'wavy.ply'}",
+                              "--out", str(out), "--planes", "0", "--samples", "20000"])
+    assert code == 0 and out.stat().st_size > 10_000
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    (flat,), (wavy,) = report["flat"], report["wavy"]
+    assert flat["samples"] > 19_000 and flat["rms_cm"] < 1e-3
+    assert abs(wavy["rms_cm"] - 100 * 0.01 / np.sqrt(2)) < 0.05 and wavy["phase_share"] > 0.9  # locked to the voxel
+    assert flatness_map.main([str(tmp_path / "gt.ply"), f"flat={tmp_path / 'shifted.ply'}", "--out", str(out), "--planes", "3"]) == 1

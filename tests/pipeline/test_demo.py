@@ -78,6 +78,13 @@ def test_demo_fast_end_to_end(nicepipe, workspace, one_thread):
         for key in ("ate_rmse_cm", "accuracy_cm", "completion_cm", "completion_ratio_pct", "depth_l1_cm"):
             assert metrics[key] is not None and metrics[key] >= 0, (folder, key)
         assert "## Run" in (run / folder / "report.md").read_text()
+    if shipped_decoders():
+        # what trajectory.png and mesh_views.png show a reader: no frame jumps off the path (on an
+        # AMD EPYC the largest per-frame error is 0.7-0.9 cm), walls and floor flat (flatness 1.35 cm
+        # against TSDF-Fusion's 0.43)
+        slam = json.loads((run / "eval" / "metrics.json").read_text())
+        assert slam["ate_max_cm"] < 2.0 and slam["ate_max_cm"] < 3 * slam["ate_median_cm"], slam
+        assert slam["flatness_cm"] < 2.0 and slam["flatness_planes"] >= 2, slam
     header = r.stdout.splitlines()[0].split()
     assert header[:4] == ["metric", "NICE-SLAM", "(nicepipe)", "TSDF-Fusion"]
     for name in ("ATE", "accuracy", "completion", "completion ratio", "depth L1"):
