@@ -61,6 +61,9 @@ class TrackingConfig:
     """lambda_pt, weight of the photometric term"""
     use_color: bool = True
     """add the photometric term at all"""
+    precision: Literal["float32", "bfloat16"] = "float32"
+    """the field's products in bfloat16 under autocast (a CPU with AVX-512 BF16, or a GPU), the
+    rendering in float32 (docs/performance.md, section Precision)"""
     variance_floor: float = 1e-4
     """added to the rendered depth variance (m^2) before dividing by its square root. The
     reference code adds 1e-10; but once occupancies saturate, a ray's variance is exactly 0 and
@@ -171,6 +174,8 @@ class MappingConfig:
     lr_imap: float = 1e-3
     """``model: imap``: Adam's rate for the whole MLP, embedding included (iMAP's 1e-3), in every
     iteration and not scaled by ``first_lr_factor`` (docs/configuration.md, "iMAP*")"""
+    precision: Literal["float32", "bfloat16"] = "float32"
+    """as ``tracking.precision``, for mapping's iterations"""
     free_space_weight: float = 5e-4
     """``imap.render: density``: weight of the free-space term, Σ |σ| over each ray's samples in
     front of 0.85 x its depth (NICE-SLAM's reference iMAP*: 0.0005); 0 leaves it out"""

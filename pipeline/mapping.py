@@ -160,7 +160,8 @@ def map_window(
             break
         rays = concat_rays(ray_parts)
         out = render_rays(
-            scene, rays, stage=stage, with_coarse=config.optimise_coarse, sampling=sampling, perturb=perturb, generator=generator
+            scene, rays, stage=stage, with_coarse=config.optimise_coarse, sampling=sampling, perturb=perturb, generator=generator,
+            precision=config.precision,
         )
         loss = _window_loss(out, rays, stage, config)
         optimizer.zero_grad(set_to_none=True)

@@ -11,6 +11,9 @@ A field may give a volume density σ_i instead (iMAP*, ``imap.render: density``)
 occupancy is then o_i = 1 − exp(−σ_i δ_i) with δ_i the distance to the next sample (iMAP Sec. 3.2),
 and the same weights follow.
 
+``precision="bfloat16"`` evaluates the field under autocast (its matrix products in bfloat16 on a
+CPU with AVX-512 BF16 or a GPU) and composites in float32 (docs/performance.md, section Precision).
+
 The renderer takes any field — a callable from points (M, 3) to a
 :class:`~nicepipe.pipeline.scene.QueryResult` — so tests can render analytic scenes;
 :func:`render_rays` wraps a :class:`~nicepipe.pipeline.scene.SceneModel`.
@@ -19,7 +22,8 @@ The renderer takes any field — a callable from points (M, 3) to a
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -30,6 +34,9 @@ from nicepipe.pipeline.scene import QueryResult, SceneModel
 
 Field = Callable[[Tensor], QueryResult]
 """points (M, 3) -> QueryResult with occupancy (M,), optionally rgb (M, 3) and coarse_occupancy (M,)."""
+
+Precision = Literal["float32", "bfloat16"]
+"""the field's arithmetic: float32, or its products in bfloat16 under autocast"""
 
 
 @dataclass
@@ -98,10 +105,27 @@ def _outside_bound(rays: Rays, z_vals: Tensor, points: Tensor, bound: Tensor) ->
         return before.reshape(-1), (outside & ~before).reshape(-1)
 
 
-def _render_chunk(field: Field, rays: Rays, z_vals: Tensor, occupied_outside: Tensor | None) -> RenderOutput:
+def _query(field: Field, points: Tensor, precision: Precision) -> QueryResult:
+    """``field(points)``, under bfloat16 autocast if asked, its outputs back in float32 (a tensor
+    shared by two outputs stays shared: the renderer reuses the weights of identical occupancies)."""
+    if precision == "float32":
+        return field(points)
+    with torch.autocast(device_type=points.device.type, dtype=torch.bfloat16):
+        q = field(points)
+    converted: dict[int, Tensor] = {}
+    values = {}
+    for f in fields(q):
+        value = getattr(q, f.name)
+        if value is not None:
+            value = converted.setdefault(id(value), value.float())
+        values[f.name] = value
+    return replace(q, **values)
+
+
+def _render_chunk(field: Field, rays: Rays, z_vals: Tensor, occupied_outside: Tensor | None, precision: Precision) -> RenderOutput:
     n, s = z_vals.shape
     points = (rays.origins[:, None, :] + rays.directions[:, None, :] * z_vals[..., None]).reshape(-1, 3)
-    q = field(points)
+    q = _query(field, points, precision)
     masks = None if occupied_outside is None else _outside_bound(rays, z_vals, points.detach(), occupied_outside)
 
     def weights_of(occ: Tensor) -> Tensor:
@@ -146,6 +170,7 @@ def render_rays_with_field(
     generator: torch.Generator | None = None,
     chunk: int | None = None,
     occupied_outside: bool = True,
+    precision: Precision = "float32",
 ) -> RenderOutput:
     """Render ``rays`` through ``field`` inside ``bound`` (2, 3).
 
@@ -157,9 +182,9 @@ def render_rays_with_field(
     outside = bound if occupied_outside else None
     n = len(rays)
     if n == 0 or chunk is None or chunk >= n:
-        return _render_chunk(field, rays, z_vals, outside)
+        return _render_chunk(field, rays, z_vals, outside, precision)
     step = max(1, int(chunk))
-    parts = [_render_chunk(field, rays[i : i + step], z_vals[i : i + step], outside) for i in range(0, n, step)]
+    parts = [_render_chunk(field, rays[i : i + step], z_vals[i : i + step], outside, precision) for i in range(0, n, step)]
     return _cat(parts)
 
 
@@ -174,6 +199,7 @@ def render_rays(
     generator: torch.Generator | None = None,
     chunk: int | None = None,
     occupied_outside: bool = True,
+    precision: Precision = "float32",
 ) -> RenderOutput:
     """Render ``rays`` through ``scene`` at ``stage`` ("coarse", "middle", "fine", "color");
     ``with_coarse`` also renders the coarse level on the same samples (tracking's and bundle
@@ -187,6 +213,7 @@ def render_rays(
         generator=generator,
         chunk=chunk,
         occupied_outside=occupied_outside,
+        precision=precision,
     )
 
 

@@ -183,7 +183,8 @@ def _track_adam(scene, camera, frame, field, pixels, init, config, sampling, n_i
         if len(u) == 0:
             break
         rays = frame_rays(camera, frame, c2w, u, v)
-        out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=pixels.jitter())
+        out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=pixels.jitter(),
+                                        precision=config.precision)
         loss, keep = _kept_loss(per_pixel_loss(out, rays.depth, rays.rgb, config), config.outlier_factor)
         pixels.record(keep)
         value = float(loss.detach())
@@ -227,7 +228,8 @@ def _track_lm(scene, camera, frame, field, pixels, init, config, sampling, n_ite
         directions = base.directions.detach().clone().requires_grad_(need_grad)
         rays = Rays(origins, directions, base.pixels, base.depth, base.rgb)
         with torch.set_grad_enabled(need_grad):
-            out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=pixels.jitter())
+            out = render_rays_with_field(field, rays, scene.bound, sampling=sampling, perturb=perturb, generator=pixels.jitter(),
+                                         precision=config.precision)
             loss_px = per_pixel_loss(out, rays.depth, rays.rgb, config)
             loss, keep = _kept_loss(loss_px, config.outlier_factor)
         pixels.record(keep)

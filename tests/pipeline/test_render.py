@@ -250,3 +250,23 @@ def test_forward_and_backward_are_bit_identical_across_runs():
         results.append([out.depth.detach(), out.color.detach()] + [p.grad for ps in scene.param_groups().values() for p in ps])
     for a, b in zip(*results):
         assert torch.equal(a, b)
+
+
+def test_bfloat16_fields_render_close_to_float32_and_composite_in_float32():
+    """Autocast's bfloat16 products move a depth by about half a centimetre on the room scene;
+    what comes back is float32, the coarse term's shared occupancy stays shared, gradients flow."""
+    scene = _room_scene()
+    u, v, depth, rgb = _batch(300)
+    rays = rays_from_pixels(CAMERA, torch.eye(4), u, v, depth, rgb)
+    full = render_rays(scene, rays, stage="color", with_coarse=True)
+    half = render_rays(scene, rays, stage="color", with_coarse=True, precision="bfloat16")
+    assert half.depth.dtype == half.weights.dtype == half.color.dtype == torch.float32
+    assert float((half.depth - full.depth).abs().mean()) < 0.02 and float((half.color - full.color).abs().mean()) < 0.03
+    again = render_rays(scene, rays, stage="color", with_coarse=True, precision="bfloat16")
+    assert torch.equal(again.depth, half.depth)
+    coarse = render_rays(scene, rays, stage="coarse", precision="bfloat16")
+    assert coarse.weights_coarse is coarse.weights  # one occupancy: one set of weights
+    scene.requires_grad_(True)
+    (half.depth.sum() + half.color.sum()).backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in scene.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in scene.parameters())
