@@ -4,10 +4,10 @@ with it (paper Sec. 4, "iMAP*"), behind the query surface of :class:`~nicepipe.p
 One MLP maps a world point to occupancy and colour: a learnable Gaussian positional embedding
 sin(p B), B ~ N(0, 25²) of 93 features (optimised with the network), 4 hidden ReLU layers of
 256 with the embedding concatenated again after the second, an occupancy head and a colour head.
-The head's output x is read as occupancy o = sigmoid(x) and rendered as NICE renders its own, so
-tracking, mapping, losses and meshing are the same code for both and only the representation
-differs; or, with ``render: density``, as iMAP's volume density σ = relu(x), each sample's
-occupancy following from its spacing (docs/configuration.md, "iMAP*"). Nothing is pretrained.
+The head's output x is read as iMAP's volume density σ = relu(x), each sample's occupancy
+following from its spacing, or (``render: occupancy``) as an occupancy o = sigmoid(x) rendered as
+NICE renders its own; tracking, mapping, losses and meshing are the same code for both models and
+only the representation differs (docs/configuration.md, "iMAP*"). Nothing is pretrained.
 The model has no grids: the mid grid's lattice it keeps is geometry only, for the observed space
 (``observed.ObservedSpace``) that mapping marks and meshing reads.
 """
@@ -41,10 +41,10 @@ class ImapConfig:
     embedding_skip: int | None = 2
     """The embedding is concatenated again to the output of this hidden layer (iMAP: the second);
     None: no skip, as NICE-SLAM's reference iMAP* network (``skips=[]``)."""
-    render: Literal["occupancy", "density"] = "occupancy"
-    """``occupancy``: o = sigmoid(x), rendered as NICE's occupancies; ``density``: σ = relu(x), the
-    sample occupancy 1 − exp(−σ δ) from the spacing δ of the ray's samples (iMAP, Sec. 3.2), with
-    mapping's free-space term (``mapping.free_space_weight``)"""
+    render: Literal["occupancy", "density"] = "density"
+    """``density``: σ = relu(x), the sample occupancy 1 − exp(−σ δ) from the spacing δ of the ray's
+    samples (iMAP, Sec. 3.2), with mapping's free-space term (``mapping.free_space_weight``);
+    ``occupancy``: o = sigmoid(x), rendered as NICE's occupancies"""
     density_step: float = 0.16
     """``render: density``: the spacing δ (m, a fine voxel) at which meshing and the mesh level read
     σ as an occupancy 1 − exp(−σ δ). The automatic level follows any monotone reading, so δ only

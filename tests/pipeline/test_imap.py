@@ -41,7 +41,7 @@ TINY = ["model=imap", "imap.hidden_size=32", "mapping.first_iters=30", "checkpoi
 
 
 def test_mlp_shapes_embedding_and_parameter_groups():
-    model = ImapModel(BOUND, ImapConfig(), SceneConfig(), torch.Generator().manual_seed(0))
+    model = ImapModel(BOUND, ImapConfig(render="occupancy"), SceneConfig(), torch.Generator().manual_seed(0))
     # iMAP: 93 Gaussian features at sigma 25, 4 hidden layers of 256, the embedding again after the second
     assert model.embedding.B.shape == (3, 93)
     assert 20 < float(model.embedding.B.detach().std()) < 30
@@ -71,7 +71,7 @@ def test_mlp_shapes_embedding_and_parameter_groups():
     assert model.observed_grid.voxel_size == SceneConfig().middle_voxel and torch.equal(model.observed_grid.bound, model.bound)
 
     # a state dict reproduces the field in a model drawn from another seed
-    other = ImapModel(BOUND, ImapConfig(), SceneConfig(), torch.Generator().manual_seed(1))
+    other = ImapModel(BOUND, ImapConfig(render="occupancy"), SceneConfig(), torch.Generator().manual_seed(1))
     assert not torch.equal(other.query(points, "color").rgb, q.rgb)
     other.load_state_dict(model.state_dict())
     assert torch.equal(other.query(points, "color").rgb, q.rgb)
@@ -79,9 +79,10 @@ def test_mlp_shapes_embedding_and_parameter_groups():
     plain = ImapModel(BOUND, ImapConfig(embedding_skip=None, hidden_layers=3), SceneConfig(), None)
     assert [layer.in_features for layer in plain.layers] == [93, 256, 256]
 
-    # density rendering: the same network, its output read as sigma = relu(x); meshing's occupancy
-    # is sigma at imap.density_step
-    dense = ImapModel(BOUND, ImapConfig(render="density", density_step=0.1), SceneConfig(), None)
+    # density rendering (the default): the same network, its output read as sigma = relu(x);
+    # meshing's occupancy is sigma at imap.density_step
+    assert ImapConfig().render == "density"
+    dense = ImapModel(BOUND, ImapConfig(density_step=0.1), SceneConfig(), None)
     dense.load_state_dict(model.state_dict())
     d = dense.query(points, "color")
     assert torch.equal(d.logit, q.logit) and torch.equal(d.density, torch.relu(q.logit)) and q.density is None
