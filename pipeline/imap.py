@@ -4,7 +4,7 @@ with it (paper Sec. 4, "iMAP*"), behind the query surface of :class:`~nicepipe.p
 One MLP maps a world point to occupancy and colour: a learnable Gaussian positional embedding
 sin(p B), B ~ N(0, 25²) of 93 features (optimised with the network), 4 hidden ReLU layers of
 256 with the embedding concatenated again after the second, an occupancy head and a colour head.
-The head's output x is read as iMAP's volume density σ = relu(x), each sample's occupancy
+The head's output x is read as iMAP's volume density σ = softplus(x), each sample's occupancy
 following from its spacing, or (``render: occupancy``) as an occupancy o = sigmoid(x) rendered as
 NICE renders its own; tracking, mapping, losses and meshing are the same code for both models and
 only the representation differs (docs/configuration.md, "iMAP*"). Nothing is pretrained.
@@ -42,9 +42,13 @@ class ImapConfig:
     """The embedding is concatenated again to the output of this hidden layer (iMAP: the second);
     None: no skip, as NICE-SLAM's reference iMAP* network (``skips=[]``)."""
     render: Literal["occupancy", "density"] = "density"
-    """``density``: σ = relu(x), the sample occupancy 1 − exp(−σ δ) from the spacing δ of the ray's
+    """``density``: σ = softplus(x), the sample occupancy 1 − exp(−σ δ) from the spacing δ of the ray's
     samples (iMAP, Sec. 3.2), with mapping's free-space term (``mapping.free_space_weight``);
     ``occupancy``: o = sigmoid(x), rendered as NICE's occupancies"""
+    density_activation: Literal["softplus", "relu"] = "softplus"
+    """``render: density``: σ = softplus(x) or relu(x) (the reference iMAP*'s). A relu density
+    whose output falls below 0 everywhere has no gradient left: on synthetic rooms 1-3 (20 frames,
+    160x120, test preset) the first mapping call emptied the field that way and it never came back"""
     density_step: float = 0.16
     """``render: density``: the spacing δ (m, a fine voxel) at which meshing and the mesh level read
     σ as an occupancy 1 − exp(−σ δ). The automatic level follows any monotone reading, so δ only
@@ -122,9 +126,9 @@ class ImapModel(nn.Module):
         return h
 
     def query(self, points: Tensor, stage: str, with_coarse: bool = False) -> QueryResult:
-        """Occupancy o = sigmoid(logit), or density relu(logit) (and colour for "color") of world
-        ``points`` (M, 3). Every stage reads the one MLP; with no coarse level ``with_coarse`` adds
-        nothing, so rendering adds no coarse depth term and tracking renders the MLP everywhere.
+        """Density softplus(logit) (or relu), or occupancy sigmoid(logit), and colour for "color", of
+        world ``points`` (M, 3). Every stage reads the one MLP; with no coarse level ``with_coarse``
+        adds nothing, so rendering adds no coarse depth term and tracking renders the MLP everywhere.
 
         Not NICE's sigmoid(10 x): the fresh MLP's output is about 1 over the whole bound, which
         that reads as solid, and a first mapping call can then empty it past the sigmoid's slope."""
@@ -134,7 +138,7 @@ class ImapModel(nn.Module):
         logit = self.occupancy_head(h).squeeze(-1)
         density = None
         if self.config.render == "density":
-            density = torch.relu(logit)
+            density = torch.relu(logit) if self.config.density_activation == "relu" else nn.functional.softplus(logit)
             occupancy = 1.0 - torch.exp(-density * self.config.density_step)
         else:
             occupancy = torch.sigmoid(logit)

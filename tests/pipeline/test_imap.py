@@ -79,14 +79,18 @@ def test_mlp_shapes_embedding_and_parameter_groups():
     plain = ImapModel(BOUND, ImapConfig(embedding_skip=None, hidden_layers=3), SceneConfig(), None)
     assert [layer.in_features for layer in plain.layers] == [93, 256, 256]
 
-    # density rendering (the default): the same network, its output read as sigma = relu(x);
+    # density rendering (the default): the same network, its output read as sigma = softplus(x);
     # meshing's occupancy is sigma at imap.density_step
     assert ImapConfig().render == "density"
     dense = ImapModel(BOUND, ImapConfig(density_step=0.1), SceneConfig(), None)
     dense.load_state_dict(model.state_dict())
     d = dense.query(points, "color")
-    assert torch.equal(d.logit, q.logit) and torch.equal(d.density, torch.relu(q.logit)) and q.density is None
-    assert torch.allclose(d.occupancy, 1 - torch.exp(-0.1 * torch.relu(q.logit)))
+    softplus = torch.nn.functional.softplus(q.logit)
+    assert torch.equal(d.logit, q.logit) and torch.equal(d.density, softplus) and q.density is None
+    assert torch.allclose(d.occupancy, 1 - torch.exp(-0.1 * softplus))
+    relu = ImapModel(BOUND, ImapConfig(density_activation="relu"), SceneConfig(), None)
+    relu.load_state_dict(model.state_dict())
+    assert torch.equal(relu.query(points, "fine").density, torch.relu(q.logit))
     assert dense.query(points, "coarse").density is not None
 
 
