@@ -594,9 +594,12 @@ def folder_problem(spec: RunSpec) -> str | None:
     if not layout.run_json.is_file():
         _, foreign = _unstarted_leftovers(layout)
         return None if not foreign else f"run folder {spec.run_dir} exists and holds no run ({foreign[0].name}); remove it or rename the batch"
+    from nicepipe.pipeline.config import config_yaml, load_saved_config  # here: model code (module docstring)
+
     try:
         meta = read_run_json(spec.run_dir)
-        saved = layout.config.read_text()
+        # as --resume reads it: a key the folder's config lacks (added since) takes its default
+        saved = config_yaml(load_saved_config(layout.config))
     except (NicepipeError, OSError) as exc:
         return str(exc)
     if Path(str(meta["sequence"])).resolve() != spec.sequence:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import h5py
 import pytest
+import yaml
 
 ray = pytest.importorskip("ray")
 
@@ -209,6 +210,17 @@ def test_the_flag_form_makes_the_plan_s_runs_and_checks_their_settings(first, ws
     assert same.stdout.splitlines() == [f"{RUNS[2]}: evaluate", f"{RUNS[3]}: evaluate"]
     other = nicepipe(ws, "batch", "replica/roomB", "--seeds", "0", "--preset", "test", *sets, "--set", "mapping.iters=3", "--name", "t", "--dry-run")
     assert "cannot run: run folder" in other.stdout and "another config (mapping.iters differ)" in other.stdout
+    # a folder made before a config key existed reads as that key's default, as --resume reads it
+    config = ws / "runs" / RUNS[2] / "config.yaml"
+    text = config.read_text()
+    try:
+        older = yaml.safe_load(text)
+        del older["mapping"]["precision"], older["tracking"]["precision"]
+        config.write_text(yaml.safe_dump(older))
+        again = nicepipe(ws, "batch", "replica/roomB", "--seeds", "0-1", "--preset", "test", *sets, "--mesh-resolution", 32, "--name", "t", "--dry-run")
+        assert again.stdout.splitlines() == same.stdout.splitlines(), again.output
+    finally:
+        config.write_text(text)
 
 
 def _plan_with(**entry: object) -> dict:
