@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -76,10 +77,8 @@ def test_scale_refuses_a_short_log(tmp_path, capsys):
     assert "at least 11" in capsys.readouterr().err
 
 
-def _floor(n: int, height) -> "trimesh.Trimesh":  # noqa: ANN001
+def _floor(n: int, height) -> trimesh.Trimesh:  # noqa: ANN001
     """A 2 x 2 m floor sampled on an n x n grid, at ``height(x, y)`` metres."""
-    import trimesh
-
     xs, ys = np.meshgrid(np.linspace(0, 2, n), np.linspace(0, 2, n), indexing="ij")
     vertices = np.stack([xs, ys, height(xs, ys)], axis=-1).reshape(-1, 3)
     idx = np.arange(n * n).reshape(n, n)
