@@ -75,8 +75,8 @@ def test_synth_over_an_old_folder_keeps_it_when_gt_mesh_does_not_fit(ws):
 
 # ----------------------------------------------------------------------------- reconstruct
 @pytest.mark.parametrize(("at_fault", "extra", "fsize"), [
-    ("config.yaml", (), 1_000),  # about 1.8 kB: the first file of a run
-    ("log.jsonl", ("--set", "checkpoint_every=100"), 2_000),  # 8 rows of about 400 bytes; the checkpoint only at the end
+    ("config.yaml", (), 1_000),  # about 2.1 kB: the first file of a run
+    ("log.jsonl", ("--set", "checkpoint_every=100"), 2_600),  # 8 rows of about 400 bytes, above the config; the checkpoint only at the end
     ("checkpoints/frame_000002.pt", (), 1_000_000),  # about 7.7 MB
 ])
 def test_a_new_run_stops_at_the_file_that_does_not_fit(ws, at_fault, extra, fsize):
