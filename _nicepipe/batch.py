@@ -11,7 +11,7 @@ A stage is done when its output exists, is newer than its inputs and was made wi
 settings: a re-run skips finished runs, resumes killed ones from their last checkpoint and redoes
 what failed. ``<workspace>/batches/<batch>/`` holds ``plan.yaml`` (the resolved plan, itself a plan),
 ``summary.json``, ``summary.csv``, ``summary.md`` (per sequence, and per method as the paper's
-Table 2), ``spread.png`` and ``runs/<run>.json`` (seconds per stage).
+Table 2), ``methods.png`` (that table as bars), ``spread.png`` and ``runs/<run>.json`` (seconds per stage).
 
 Imports of torch's model code (``nicepipe.pipeline``, ``nicepipe.tools`` but the report) stay inside
 the functions: a Ray worker imports this module before :func:`run_task` sets the run's thread
@@ -1175,8 +1175,10 @@ def summary_markdown(plan: Plan, rows: list[dict], groups: list[dict], results: 
               "- **seconds**: wall time of the run's stages (reconstruct, mesh, cull and evaluate; for TSDF-Fusion the fusion and "
               "its evaluation), including the earlier part of a resumed run", ""]
     if plot:
-        lines += ["## Spread over the seeds", "", "![spread](spread.png)", ""]
+        lines += ["## Spread over the seeds", "", "![per method](methods.png)", "", "![spread](spread.png)", ""]
     return "\n".join(lines)
+
+
 def summary_csv(rows: list[dict]) -> str:
     """``summary.csv``: the rows as they are in ``summary.json``."""
     out = io.StringIO()
@@ -1214,6 +1216,44 @@ def spread_plot(path: Path, rows: list[dict], groups: list[dict]) -> bool:
     return True
 
 
+def methods_plot(path: Path, rows: list[dict], methods: list[dict]) -> bool:
+    """``methods.png``: the table per method as bars, a row of metrics per protocol: the mean of each
+    method's runs with its std, and every run as a point; False when no run finished."""
+    import matplotlib  # here: only the summary plots with it
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    protocols = list(dict.fromkeys(m["protocol"] for m in methods))
+    keys = [k for k in METHOD_KEYS if any(k in m["metrics"] for m in methods)]
+    if not keys or not protocols:
+        return False
+    fused = {r["label"] for r in rows if is_baseline(r)}
+    width = max(2.6, 0.55 * max(sum(1 for m in methods if m["protocol"] == p) for p in protocols) + 1.2)
+    fig, axes = plt.subplots(len(protocols), len(keys), figsize=(width * len(keys), 3.2 * len(protocols)), squeeze=False)
+    for row, protocol in enumerate(protocols):
+        for col, key in enumerate(keys):
+            ax = axes[row, col]
+            shown = [m for m in methods if m["protocol"] == protocol and key in m["metrics"]]
+            for x, m in enumerate(shown):
+                stat = m["metrics"][key]
+                ax.bar(x, stat["mean"], yerr=stat.get("std") or 0.0, color="tab:grey" if m["baseline"] else "tab:blue",
+                       alpha=0.55, capsize=3)
+                values = [r[key] for r in rows if r["protocol"] == protocol and r["status"] != "failed"
+                          and method_name(r, fused) == m["method"] and is_baseline(r) == m["baseline"] and r[key] is not None]
+                ax.plot([x] * len(values), values, "o", color="black", markersize=2.5, alpha=0.6)
+            ax.set_xticks(range(len(shown)))
+            ax.set_xticklabels([m["method"] for m in shown], fontsize=7, rotation=30, ha="right")
+            better = "higher" if key in HIGHER_IS_BETTER else "lower"
+            ax.set_title(f"{SHORT_LABELS[key]}, {better} is better" + (f"\nculling {protocol}" if len(protocols) > 1 else ""), fontsize=8)
+            ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(Path(path)) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+    return True
+
+
 def _box(ax, key: str, rows: list[dict], groups: list[dict], names: list[str]) -> None:  # noqa: ANN001 - a matplotlib Axes
     """One metric's boxes, a box per group with its seeds as points; the ATE of a baseline (the run's
     own poses) and under a second protocol (the same trajectory) left out."""
@@ -1234,13 +1274,14 @@ def _box(ax, key: str, rows: list[dict], groups: list[dict], names: list[str]) -
 
 def write_summaries(plan: Plan, rows: list[dict], groups: list[dict], results: list[dict], seconds: float,
                     methods: list[dict] | None = None) -> list[Path]:
-    """``summary.json``, ``summary.csv``, ``summary.md`` and ``spread.png`` in the batch folder, each atomically."""
+    """``summary.json``, ``summary.csv``, ``summary.md``, ``methods.png`` and ``spread.png`` in the batch folder, each atomically."""
     folder = ensure_writable_dir(plan.folder)
     methods = method_groups(rows) if methods is None else methods
     body = {"batch": plan.name, "plan": str(folder / "plan.yaml"), "workspace": str(plan.workspace), "seconds": round(seconds, 1),
             "evaluation": plan.evaluation.as_mapping(), "runs": rows, "groups": groups, "methods": methods}
     write_text_atomic(folder / "summary.json", json.dumps(body, indent=2) + "\n")
     write_text_atomic(folder / "summary.csv", summary_csv(rows))
-    plot = spread_plot(folder / "spread.png", rows, groups)
+    plot = spread_plot(folder / "spread.png", rows, groups) and methods_plot(folder / "methods.png", rows, methods)
     write_text_atomic(folder / "summary.md", summary_markdown(plan, rows, groups, results, seconds, plot=plot, methods=methods))
-    return [folder / "summary.md", folder / "summary.json", folder / "summary.csv"] + ([folder / "spread.png"] if plot else [])
+    plots = [folder / "methods.png", folder / "spread.png"] if plot else []
+    return [folder / "summary.md", folder / "summary.json", folder / "summary.csv"] + plots

@@ -106,6 +106,8 @@ def test_the_table_per_method_is_the_mean_of_its_runs_under_each_protocol(first,
     assert "| replica/roomA | nice (test) | tsdf-64 | co-slam | 1 |" in md  # the per-sequence table, with the protocol
     assert "| replica/roomB | imap (test) | imap | nice-slam | 1 |" in md
     assert "`co-slam` for the tables and rows marked co-slam" in md
+    # the same table as bars, a row per protocol
+    assert "![per method](methods.png)" in md and (ws / "batches" / "tab" / "methods.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "per method, over all sequences and seeds" in first.stdout and "co-slam    tsdf-96" in first.stdout
     assert [s.name for s in load_plan(ws / "batches" / "tab" / "plan.yaml", ws).runs] == NICE + IMAP
 
