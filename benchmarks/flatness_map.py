@@ -26,20 +26,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 
-from nicepipe.tools.evaluation.flatness import ground_truth_planes, nearest_surface_points  # noqa: E402
+from nicepipe.tools.evaluation.flatness import ground_truth_planes, plane_residuals  # noqa: E402
 
 PHASE_BINS = 8  # bins of the phase within a voxel along each in-plane axis
 
 
 def plane_offsets(gt: trimesh.Trimesh, planes: list, points: np.ndarray, band: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per plane, the samples (K, 3) that belong to it and their signed offsets (K,) about their mean."""
-    nearest, face = nearest_surface_points(gt, points)
-    out = []
-    for plane in planes:
-        on = np.isin(face, plane.faces) & (np.linalg.norm(points - nearest, axis=1) <= band)
-        d = points[on] @ plane.normal - plane.offset
-        out.append((points[on], d - d.mean() if len(d) else d))
-    return out
+    """Per plane, the samples (K, 3) that belong to it and their signed offsets (K,) about their
+    mean, as ``flatness_cm`` takes them."""
+    plane, x, residual = plane_residuals(points, gt, planes, band)
+    return [(x[plane == i], residual[plane == i]) for i in range(len(planes))]
 
 
 def phase_share(points: np.ndarray, offsets: np.ndarray, normal: np.ndarray, voxel: float, origin: np.ndarray) -> float | None:

@@ -93,24 +93,33 @@ def flatness(
     if not planes:
         out["flatness_unavailable"] = f"the ground-truth mesh has no planar region of at least {min_area:g} m²"
         return out
+    plane, _, residual = plane_residuals(rec_points, gt_mesh, planes, band)
+    if not len(plane):
+        out["flatness_unavailable"] = (f"no reconstruction sample lies within {100 * band:g} cm of the ground truth's "
+                                       f"{len(planes)} planar regions of at least {min_area:g} m²")
+        return out
+    out["flatness_cm"] = 100.0 * float(np.sqrt(np.mean(residual ** 2)))
+    out["flatness_planes"] = int(np.count_nonzero(np.bincount(plane, minlength=len(planes))))
+    out["flatness_points"] = int(len(residual))
+    return out
+
+
+def plane_residuals(
+    rec_points: np.ndarray, gt_mesh: trimesh.Trimesh, planes: list[GroundTruthPlane], band: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The samples of ``rec_points`` (N, 3) that belong to one of ``planes`` (module docstring):
+    the index of their plane in ``planes`` (K,), the samples (K, 3) and their signed distances
+    about their plane's mean (K,), what ``flatness_cm`` pools."""
     plane_of_face = np.full(len(gt_mesh.faces), -1, dtype=np.int64)
     for i, plane in enumerate(planes):
         plane_of_face[plane.faces] = i
     nearest, face = nearest_surface_points(gt_mesh, rec_points)
     plane = plane_of_face[face]
     keep = (plane >= 0) & (np.linalg.norm(rec_points - nearest, axis=1) <= band)
-    if not keep.any():
-        out["flatness_unavailable"] = (f"no reconstruction sample lies within {100 * band:g} cm of the ground truth's "
-                                       f"{len(planes)} planar regions of at least {min_area:g} m²")
-        return out
     plane, x = plane[keep], rec_points[keep]
     normals = np.stack([p.normal for p in planes])
     offsets = np.array([p.offset for p in planes])
     d = np.einsum("ij,ij->i", x, normals[plane]) - offsets[plane]
     counts = np.bincount(plane, minlength=len(planes))
     means = np.bincount(plane, weights=d, minlength=len(planes)) / np.maximum(counts, 1)
-    residual = d - means[plane]
-    out["flatness_cm"] = 100.0 * float(np.sqrt(np.mean(residual ** 2)))
-    out["flatness_planes"] = int(np.count_nonzero(counts))
-    out["flatness_points"] = int(len(d))
-    return out
+    return plane, x, d - means[plane]
