@@ -52,8 +52,7 @@ class ImapConfig:
     density_step: float = 0.16
     """``render: density``: the spacing δ (m, a fine voxel) at which meshing and the mesh level read
     σ as an occupancy 1 − exp(−σ δ). The automatic level follows any monotone reading, so δ only
-    moves the surface where the level is clipped to 0.05-0.95: at 0.05 m the median at synthetic
-    room 0's sensor depth (iMAP*, 40 frames, test preset) read 0.04 and was clipped"""
+    moves the surface where the level is clipped (below 1e-4 or above 0.95, ``iso_level``)"""
 
     def __post_init__(self) -> None:
         for name in ("hidden_size", "hidden_layers", "fourier_features"):

@@ -12,7 +12,7 @@ import torch
 from nicepipe.camera import Camera, backproject
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.scene import QueryResult, SceneModel
-from nicepipe.tools.meshing.iso_level import LEVEL_RANGE, MIN_POINTS, PAPER_LEVEL, parse_level, sensor_depth_level
+from nicepipe.tools.meshing.iso_level import DENSITY_FLOOR, LEVEL_RANGE, MIN_POINTS, PAPER_LEVEL, describe_level, parse_level, sensor_depth_level
 from nicepipe.tools.meshing.meshing import MeshSettings, extract_mesh, occupancy_volume
 from nicepipe.tools.meshing.observed_hull import hull_of_points, hull_of_run_points, looked_through
 
@@ -153,6 +153,41 @@ def test_the_sensor_depth_level_reads_only_mapped_points_and_is_bounded():
     assert sensor_depth_level(empty, None, measured).level == LEVEL_RANGE[0]
     few = sensor_depth_level(soft_wall(bound, 1.04, 0.3), None, measured[: MIN_POINTS - 1])
     assert few.level == PAPER_LEVEL and "only 99 sensor-depth points" in few.note
+
+
+def density_wall(bound: list[list[float]], sigma_at_sensor: float, step: float = 0.16) -> SceneModel:
+    """iMAP*'s reading: a density that grows tenfold every 2 cm past x = 1 (``sigma_at_sensor`` / m
+    there), answered as the occupancy 1 - exp(-sigma step) with the density beside it."""
+    scene = SceneModel(torch.tensor(bound, dtype=torch.float32), generator=torch.Generator().manual_seed(0))
+
+    def query(points, stage, with_coarse=False):  # noqa: ANN001, ANN202
+        sigma = sigma_at_sensor * torch.pow(10.0, (points[:, 0] - 1.0) / 0.02)
+        occupancy = 1.0 - torch.exp(-sigma * step)
+        rgb = torch.full((len(points), 3), 0.5) if stage == "color" else None
+        return QueryResult(sigma, occupancy, rgb, density=sigma)
+
+    scene.query = query
+    return scene
+
+
+def test_a_density_field_is_meshed_at_its_own_sensor_depth_level_below_the_occupancy_clip():
+    """A fog-like density (occupancy 0.003 at the measured depth) gets that level, not 0.05, which
+    would put its surface 2.4 cm behind the measured points; an occupancy field keeps the clip."""
+    bound = [[0.0, -1.0, -1.0], [2.0, 1.0, 1.0]]
+    rng = np.random.default_rng(2)
+    measured = np.c_[np.full(400, 1.0), rng.uniform(-0.9, 0.9, (400, 2))]
+    scene = density_wall(bound, sigma_at_sensor=0.02)
+    iso = sensor_depth_level(scene, None, measured)
+    assert iso.level == pytest.approx(1 - np.exp(-0.02 * 0.16), rel=1e-3) and iso.level < LEVEL_RANGE[0]
+    assert iso.density_quartiles[1] == pytest.approx(0.02, rel=1e-4)
+    summary = iso.summary()
+    assert summary["density_quartiles"][1] == pytest.approx(0.02, abs=1e-4) and "density 0.02 / m" in describe_level(summary)
+    x = np.asarray(extract_mesh(scene, None, MeshSettings(resolution=201, level=iso.level)).vertices)[:, 0]
+    x_clipped = np.asarray(extract_mesh(scene, None, MeshSettings(resolution=201, level=LEVEL_RANGE[0])).vertices)[:, 0]
+    assert np.abs(x - 1.0).max() < 3e-3 and x_clipped.min() > 1.02  # 1 cm grid planes, linear between them
+    assert sensor_depth_level(density_wall(bound, 1e-6), None, measured).level == DENSITY_FLOOR
+    assert "density_quartiles" not in sensor_depth_level(soft_wall(bound, 1.04, 0.01), None, measured).summary()
+    assert sensor_depth_level(soft_wall(bound, 1.04, 0.01), None, measured).level == LEVEL_RANGE[0]
 
 
 def test_mesh_level_parsing():
