@@ -19,5 +19,4 @@ runs:
   - label: imap
     sequences: [replica/synth0, replica/synth1, replica/synth2, replica/synth3,
                 replica/synth4, replica/synth5, replica/synth6, replica/synth7]
-    seeds: 0                # one run per room: an iMAP* run costs about 8 s a frame here
     set: [model=imap, imap.render=density]
