@@ -575,7 +575,8 @@ def _unstarted_leftovers(layout: RunLayout) -> tuple[list[Path], list[Path]]:
 
 
 def _config_differences(saved: str, planned: str) -> list[str]:
-    """Dotted keys whose values differ between two ``config.yaml`` texts."""
+    """Dotted keys whose values differ between two ``config.yaml`` texts, less the ``imap.`` section
+    where neither is an iMAP* run (``model: nice`` reads none of it)."""
     def flat(node: object, prefix: str = "") -> dict[str, object]:
         if not isinstance(node, dict):
             return {prefix[:-1]: node}
@@ -585,7 +586,8 @@ def _config_differences(saved: str, planned: str) -> list[str]:
         return out
 
     a, b = flat(yaml.safe_load(saved) or {}), flat(yaml.safe_load(planned) or {})
-    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    ignored = "imap." if "imap" not in (a.get("model"), b.get("model")) else None
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not (ignored and k.startswith(ignored)))
 
 
 def folder_problem(spec: RunSpec) -> str | None:

@@ -216,9 +216,12 @@ def test_the_flag_form_makes_the_plan_s_runs_and_checks_their_settings(first, ws
     try:
         older = yaml.safe_load(text)
         del older["mapping"]["precision"], older["tracking"]["precision"]
+        older["imap"]["render"] = "occupancy"  # read only by model: imap, so not a difference for this NICE run
         config.write_text(yaml.safe_dump(older))
         again = nicepipe(ws, "batch", "replica/roomB", "--seeds", "0-1", "--preset", "test", *sets, "--mesh-resolution", 32, "--name", "t", "--dry-run")
         assert again.stdout.splitlines() == same.stdout.splitlines(), again.output
+        imap = nicepipe(ws, "batch", "replica/roomB", "--seeds", "0", "--preset", "test", *sets, "--set", "model=imap", "--name", "t", "--dry-run")
+        assert "another config (imap.render, model differ)" in imap.stdout, imap.output
     finally:
         config.write_text(text)
 
