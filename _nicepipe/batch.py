@@ -810,6 +810,7 @@ def start_ray(ray: ModuleType, *, address: str | None = None, cpus: int | None =
     except (ConnectionError, RuntimeError, ValueError) as exc:
         what = f"cannot join the Ray cluster at {address}" if address else "cannot start a local Ray cluster"
         raise NicepipeError(f"{what}: {' '.join(str(exc).split())}") from exc
+    interrupt.reclaim()  # a kill stops the batch as Ctrl-C does, not through Ray's stack dump
     return True
 
 

@@ -51,6 +51,15 @@ def install() -> None:
     sys.unraisablehook = hook
 
 
+def reclaim() -> None:
+    """Route SIGINT and SIGTERM through the recording handler again after a library replaced them
+    (``ray.init`` installs its own SIGTERM handler, which dumps every thread's stack); only where
+    :func:`install` ran."""
+    if _INSTALLED:
+        signal.signal(signal.SIGINT, _on_sigint)
+        signal.signal(signal.SIGTERM, _on_sigint)
+
+
 def check() -> None:
     """Raise ``KeyboardInterrupt`` if Ctrl-C was pressed, whether or not it was swallowed."""
     if _PENDING:

@@ -179,18 +179,21 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_ctrl_c_cancels_the_runs_stops_its_cluster_and_exits_130(first, ws: Path):
-    plan = PLAN | {"name": "stop", "set": ["decoders=random"], "runs": [{"sequence": "replica/roomA", "seeds": "5-6"}]}
-    path = write_plan(ws.parent / "stop.yaml", plan)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_cancels_the_runs_stops_its_cluster_and_exits_130(first, ws: Path, sig: signal.Signals):
+    """Ctrl-C, and a kill (SIGTERM, as from a job scheduler), which Ray's own handler took before."""
+    name = f"stop{int(sig)}"
+    plan = PLAN | {"name": name, "set": ["decoders=random"], "runs": [{"sequence": "replica/roomA", "seeds": "5-6"}]}
+    path = write_plan(ws.parent / f"{name}.yaml", plan)
     proc = subprocess.Popen([sys.executable, "-m", "nicepipe.cli", "--workspace", str(ws), "batch", str(path), "--cpus", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    runs = [RunLayout(ws / "runs" / f"stop-replica-roomA-test-s{seed}") for seed in (5, 6)]
+    runs = [RunLayout(ws / "runs" / f"{name}-replica-roomA-test-s{seed}") for seed in (5, 6)]
     deadline = time.monotonic() + 120
     while not any(r.run_json.is_file() for r in runs):  # a run has started
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.1)
     cluster = _descendants(proc.pid)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=90)
     assert proc.returncode == 130, err
     assert "nicepipe: batch stopped: " in err and err.splitlines()[-1] == "nicepipe: interrupted" and "Traceback" not in err
