@@ -19,6 +19,7 @@ from typing import Literal
 from nicepipe.errors import NicepipeError
 from nicepipe.pipeline.config_loader import build, deep_merge, dump_yaml, parse_override, read_yaml
 from nicepipe.pipeline.imap import ImapConfig
+from nicepipe.pipeline.render import Precision
 from nicepipe.pipeline.sampling import SamplingConfig
 from nicepipe.pipeline.scene import SceneConfig
 
@@ -61,7 +62,7 @@ class TrackingConfig:
     """lambda_pt, weight of the photometric term"""
     use_color: bool = True
     """add the photometric term at all"""
-    precision: Literal["float32", "bfloat16"] = "float32"
+    precision: Precision = "float32"
     """the field's products in bfloat16 under autocast (a CPU with AVX-512 BF16, or a GPU), the
     rendering in float32 (docs/performance.md, section Precision)"""
     variance_floor: float = 1e-4
@@ -174,7 +175,7 @@ class MappingConfig:
     lr_imap: float = 1e-3
     """``model: imap``: Adam's rate for the whole MLP, embedding included (iMAP's 1e-3), in every
     iteration and not scaled by ``first_lr_factor`` (docs/configuration.md, "iMAP*")"""
-    precision: Literal["float32", "bfloat16"] = "float32"
+    precision: Precision = "float32"
     """as ``tracking.precision``, for mapping's iterations"""
     free_space_weight: float = 5e-4
     """``imap.render: density``: weight of the free-space term, Σ |σ| over each ray's samples in
