@@ -1042,16 +1042,22 @@ def method_name(row: dict, fused_labels: set[str]) -> str:
     return row["method"] if len(fused_labels) <= 1 else f"{row['method']} ({row['label']})"
 
 
+def method_key(row: dict, fused: set[str]) -> tuple[str, bool, str]:
+    """(protocol, baseline, method) of a summary row: the row of :func:`method_groups` it counts in;
+    ``fused`` holds the labels whose runs a baseline fused."""
+    return row["protocol"], is_baseline(row), method_name(row, fused)
+
+
 def method_groups(rows: list[dict]) -> list[dict]:
     """The paper's Table 2: per protocol and method, mean and (population) std of each metric over
     every run of the method (sequences x seeds), failed runs left out. A baseline fuses its run's
     poses, so its ATE is that run's and is left out; SLAM methods come first, then the baselines."""
     fused = {r["label"] for r in rows if is_baseline(r)}
-    order = sorted(dict.fromkeys((r["protocol"], is_baseline(r), method_name(r, fused)) for r in rows),
+    order = sorted(dict.fromkeys(method_key(r, fused) for r in rows),
                    key=lambda k: ([r["protocol"] for r in rows].index(k[0]), k[1]))
     methods = []
     for protocol, baseline, name in order:
-        members = [r for r in rows if (r["protocol"], is_baseline(r), method_name(r, fused)) == (protocol, baseline, name)]
+        members = [r for r in rows if method_key(r, fused) == (protocol, baseline, name)]
         ok = [r for r in members if r["status"] != "failed"]
         keys = [k for k in METHOD_KEYS if not (baseline and k == "ate_rmse_cm")]
         stats = aggregate_runs(ok)
@@ -1242,8 +1248,8 @@ def methods_plot(path: Path, rows: list[dict], methods: list[dict]) -> bool:
                 stat = m["metrics"][key]
                 ax.bar(x, stat["mean"], yerr=stat.get("std") or 0.0, color="tab:grey" if m["baseline"] else "tab:blue",
                        alpha=0.55, capsize=3)
-                values = [r[key] for r in rows if r["protocol"] == protocol and r["status"] != "failed"
-                          and method_name(r, fused) == m["method"] and is_baseline(r) == m["baseline"] and r[key] is not None]
+                values = [r[key] for r in rows if r["status"] != "failed" and r[key] is not None
+                          and method_key(r, fused) == (protocol, m["baseline"], m["method"])]
                 ax.plot([x] * len(values), values, "o", color="black", markersize=2.5, alpha=0.6)
             ax.set_xticks(range(len(shown)))
             ax.set_xticklabels([m["method"] for m in shown], fontsize=7, rotation=30, ha="right")

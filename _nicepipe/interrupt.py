@@ -35,10 +35,7 @@ def install() -> None:
     the swallowed interrupt's "Exception ignored" traceback off the terminal: the next progress
     step reports it as the one line "nicepipe: interrupted"."""
     global _INSTALLED
-    signal.signal(signal.SIGINT, _on_sigint)
-    # a kill (SIGTERM, as from a job scheduler) stops the same way, so half-written outputs are
-    # removed rather than left under their temporary names
-    signal.signal(signal.SIGTERM, _on_sigint)
+    _route()
     if _INSTALLED:  # main() may run several times in one process (tests): wrap the hook once
         return
     _INSTALLED = True
@@ -56,8 +53,14 @@ def reclaim() -> None:
     (``ray.init`` installs its own SIGTERM handler, which dumps every thread's stack); only where
     :func:`install` ran."""
     if _INSTALLED:
-        signal.signal(signal.SIGINT, _on_sigint)
-        signal.signal(signal.SIGTERM, _on_sigint)
+        _route()
+
+
+def _route() -> None:
+    signal.signal(signal.SIGINT, _on_sigint)
+    # a kill (SIGTERM, as from a job scheduler) stops the same way, so half-written outputs are
+    # removed rather than left under their temporary names
+    signal.signal(signal.SIGTERM, _on_sigint)
 
 
 def check() -> None:
